@@ -1,0 +1,44 @@
+"""Shared fixtures. Module-specific fixtures live in their own test files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxkart import episode_store
+
+
+def write_synthetic_store(store_dir, num_episodes=6, min_steps=20, max_steps=40,
+                          image_shape=(96, 128, 3), seed=0):
+    """Writes `num_episodes` small random episodes in the real store format; returns the path.
+
+    Rewards are -1 per step plus random progress, so returns-to-go look like the game's.
+    """
+    rng = np.random.default_rng(seed)
+    for i in range(num_episodes):
+        steps = int(rng.integers(min_steps, max_steps + 1))
+        actions = np.stack([
+            rng.uniform(-1, 1, steps),            # steer
+            rng.uniform(0, 1, steps),             # acceleration
+            rng.integers(0, 2, steps),            # drift
+            rng.integers(0, 2, steps),            # brake
+        ], axis=1).astype(np.float32)
+        rewards = (-1.0 + rng.uniform(0, 2.5, steps)).astype(np.float32)
+        arrays = dict(
+            images=rng.integers(0, 256, (steps, *image_shape), dtype=np.uint8),
+            velocity=rng.normal(0, 10, (steps, 3)).astype(np.float32),
+            rotation=rng.normal(0, 1, (steps, 4)).astype(np.float32),
+            actions=actions,
+            rewards=rewards,
+        )
+        meta = dict(controller="synthetic", drift=True, noise_level=0.0, seed=i,
+                    track="synthetic", laps=1, finished=True, rescues=0,
+                    **{"return": float(rewards.astype(np.float64).sum())})
+        episode_store.write_episode(store_dir, episode_store.episode_name(i), arrays, meta)
+    return store_dir
+
+
+@pytest.fixture
+def synthetic_store(tmp_path):
+    """A store of 6 random episodes (20-40 steps, 96x128x3 images) in tmp_path/store."""
+    return write_synthetic_store(tmp_path / "store")
