@@ -11,6 +11,7 @@ Layout of a store (a directory)::
         actions.npy             float32 [T, 4]            a_t = (steer, acceleration, drift, brake)
         rewards.npy             float32 [T]               r_t, earned by applying a_t to o_t
         returns_to_go.npy       float32 [T]               sum_{t' >= t} r_t'
+        aim_points.npy          float32 [T, 2]            exact aim point at o_t (optional)
       .episode_00001.tmp-...    an episode being written (ignored, removed on resume)
 
 Step t of an episode is aligned: a_t was chosen from o_t, and r_t is what stepping a_t earned.
@@ -45,6 +46,7 @@ ARRAY_SPECS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
     "actions": (np.dtype(np.float32), (len(ACTION_NAMES),)),
     "rewards": (np.dtype(np.float32), ()),
     "returns_to_go": (np.dtype(np.float32), ()),
+    "aim_points": (np.dtype(np.float32), (2,)),  # exact aim point at o_t (privileged; optional)
 }
 REQUIRED_ARRAYS = ("velocity", "rotation", "actions", "rewards", "returns_to_go")
 

@@ -1,0 +1,28 @@
+"""Collects episodes into an episode store, resumably. See jaxkart/collect.py.
+
+    python collect.py --config configs/collect_small.py [--config.workers=2 ...]
+    python collect.py --validate data/lighthouse_small
+"""
+
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from jaxkart import collect as collect_lib
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", "configs/collect_small.py", "Collection config file (get_config()).")
+_VALIDATE = flags.DEFINE_string("validate", None, "Validate this store and exit.")
+
+
+def main(argv):
+    if len(argv) > 1:
+        sys.exit(f"error: unexpected arguments {argv[1:]}; see --help")
+    if _VALIDATE.value:
+        sys.exit(collect_lib.print_validation(_VALIDATE.value))
+    collect_lib.collect(_CONFIG.value)
+
+
+if __name__ == "__main__":
+    app.run(main)

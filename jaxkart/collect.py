@@ -1,0 +1,275 @@
+"""Resumable, parallel collection of episodes from a schedule (coach and game AI) into a store.
+
+    python collect.py --config configs/collect_small.py            # the small default
+    python collect.py --config configs/collect_paper.py            # the paper's 150 episodes
+    python collect.py --validate data/lighthouse_small             # check a store
+
+The schedule is expanded into a fixed list of episodes (index, controller, drift, noise, seed);
+episode i is done when `episode_{i:05d}` exists in the store. Episodes are written atomically
+by worker processes (one game per process), so a run killed at any moment (the main process or
+a worker, even with kill -9) is finished by running the same command again: partial episodes
+are removed, finished ones kept, and a crashed game's episode is redone.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from jaxkart import episode_store
+
+SCHEDULE_FILE = "collection.json"
+MAX_ATTEMPTS = 3  # per episode, counting game crashes
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One scheduled episode."""
+
+    index: int
+    controller: str  # "coach" or "ai"
+    drift: bool  # coach only: drift allowed
+    noise_level: float  # coach only: 0, 0.5 (medium) or 1 (high)
+    seed: int  # race seed and noise seed
+
+
+def expand_schedule(config) -> list[EpisodeSpec]:
+    """The schedule's groups, in order, as a flat list of episodes with seeds base_seed + i."""
+    specs = []
+    for group in config.schedule:
+        controller = group["controller"]
+        if controller not in ("coach", "ai"):
+            raise ValueError(f"unknown controller {controller!r} in the schedule; "
+                             "use 'coach' or 'ai'")
+        for _ in range(int(group["episodes"])):
+            index = len(specs)
+            specs.append(EpisodeSpec(index=index, controller=controller,
+                                     drift=bool(group.get("drift", True)),
+                                     noise_level=float(group.get("noise_level", 0.0)),
+                                     seed=int(config.base_seed) + index))
+    return specs
+
+
+def _race_settings(config) -> dict:
+    return dict(track=config.track, laps=int(config.laps), max_steps=int(config.max_steps),
+                render=bool(config.render), difficulty=int(config.difficulty))
+
+
+# --- worker side -----------------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _worker_init(progress_queue, settings: dict) -> None:
+    _set_parent_death_signal()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
+    _WORKER.update(queue=progress_queue, settings=settings, envs={})
+
+
+def _set_parent_death_signal() -> None:
+    """Dies with the main process (kill -9 included), so no orphan writes into the store."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def _worker_env(controller: str):
+    """This process's environment for `controller` (one game per process, reused)."""
+    from jaxkart.env import SuperTuxKartEnv
+
+    kind = "ai" if controller == "ai" else "agent"
+    envs = _WORKER["envs"]
+    if kind not in envs:
+        envs[kind] = SuperTuxKartEnv(controller=kind, **_WORKER["settings"])
+    return envs[kind]
+
+
+def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
+    """Plays one scheduled episode and writes it to the store; returns its metadata."""
+    from jaxkart.controllers import Coach, GameAI
+
+    settings = _WORKER["settings"]
+    env = _worker_env(spec.controller)
+    if spec.controller == "ai":
+        controller = GameAI(difficulty=settings["difficulty"])
+    else:
+        controller = Coach(drift=spec.drift, noise_level=spec.noise_level)
+    obs, info = env.reset(seed=spec.seed)
+    controller.reset(spec.seed)
+    images, velocity, rotation, actions, rewards, aims = [], [], [], [], [], []
+    done, reported = False, 0
+    while not done:
+        action = controller.act(obs, info)
+        if settings["render"]:
+            images.append(obs["image"])
+        velocity.append(obs["velocity"])
+        rotation.append(obs["rotation"])
+        aims.append(info["aim"])
+        obs, reward, terminated, truncated, info = env.step(action)
+        taken = info.get("ai_action", action)
+        actions.append([taken["steer"], taken["acceleration"], taken["drift"], taken["brake"]])
+        rewards.append(reward)
+        done = terminated or truncated
+        if info["steps"] - reported >= 50 or done:
+            _WORKER["queue"].put(info["steps"] - reported)
+            reported = info["steps"]
+    arrays = dict(velocity=np.stack(velocity), rotation=np.stack(rotation),
+                  actions=np.asarray(actions, np.float32), rewards=np.asarray(rewards, np.float32),
+                  aim_points=np.stack(aims))
+    if images:
+        arrays["images"] = np.stack(images)
+    meta = dict(controller.describe(), seed=spec.seed, index=spec.index, **settings,
+                finished=bool(info["finished"]), rescues=int(info["rescues"]),
+                distance=float(info["distance"]), finish_time=info["finish_time"],
+                truncated=bool(truncated))
+    meta["return"] = float(np.sum(np.asarray(rewards, np.float64)))
+    name = episode_store.episode_name(spec.index)
+    try:
+        episode_store.write_episode(store_dir, name, arrays, meta)
+    except FileExistsError:
+        pass  # finished meanwhile by another run: keep that one
+    meta["steps"] = len(rewards)
+    return meta
+
+
+# --- main side -------------------------------------------------------------------------------
+
+
+def _check_schedule(store: Path, config, specs: list[EpisodeSpec]) -> None:
+    """Records the schedule in the store; refuses a store collected with a different one."""
+    record = {"race": _race_settings(config), "episodes": [asdict(s) for s in specs]}
+    path = store / SCHEDULE_FILE
+    if path.exists():
+        with open(path) as f:
+            old = json.load(f)
+        if old != record:
+            raise SystemExit(
+                f"error: {store} was collected with a different schedule or race settings "
+                f"({path}); use another --config.store, or delete the store to start over")
+        return
+    store.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(tmp, path)
+
+
+def collect(config) -> dict:
+    """Runs the schedule of `config` until every episode is in the store; returns a summary."""
+    from tqdm import tqdm
+
+    specs = expand_schedule(config)
+    store = Path(config.store)
+    _check_schedule(store, config, specs)
+    removed = episode_store.remove_partial_episodes(store)
+    done = set(episode_store.finished_episode_names(store))
+    todo = [s for s in specs if episode_store.episode_name(s.index) not in done]
+    workers = int(config.workers) or os.cpu_count() or 1
+    workers = max(1, min(workers, len(todo))) if todo else 1
+    print(f"collect: {len(specs)} episodes in {store}: {len(specs) - len(todo)} done, "
+          f"{len(todo)} to run on {workers} worker(s)"
+          + (f"; removed {len(removed)} partial" if removed else ""), flush=True)
+    attempts = {s.index: 0 for s in todo}
+    frames, start = 0, time.monotonic()
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), unit="ep",
+               dynamic_ncols=True, disable=None)
+    context = mp.get_context("spawn")
+    progress = context.Queue()
+    pending = list(todo)
+    failed = []
+    while pending:
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                                 initargs=(progress, _race_settings(config))) as pool:
+            futures = {}
+            for spec in pending:
+                attempts[spec.index] += 1
+                futures[pool.submit(run_episode, spec, str(store))] = spec
+            pending = []
+            broken = False
+            while futures:
+                finished, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
+                frames += _drain(progress)
+                bar.set_postfix_str(f"{frames / max(time.monotonic() - start, 1e-9):.1f} frames/s")
+                for future in finished:
+                    spec = futures.pop(future)
+                    try:
+                        meta = future.result()
+                        bar.update(1)
+                        bar.write(f"  {episode_store.episode_name(spec.index)}: "
+                                  f"{meta['controller']} drift={spec.drift} "
+                                  f"noise={spec.noise_level} seed={spec.seed}: "
+                                  f"{meta['steps']} steps, return {meta['return']:.1f}, "
+                                  f"finished={meta['finished']}")
+                    except BrokenProcessPool:
+                        broken = True
+                        pending.append(spec)
+                    except Exception as e:  # a game error: retry the episode
+                        bar.write(f"  episode {spec.index} failed: {type(e).__name__}: {e}")
+                        pending.append(spec)
+                if broken:
+                    pending.extend(futures.values())
+                    futures = {}
+                    bar.write("  a game process died; restarting workers and redoing its "
+                              "episodes")
+        if pending:
+            episode_store.remove_partial_episodes(store)  # left by the workers that died
+        for spec in list(pending):
+            if attempts[spec.index] >= MAX_ATTEMPTS:
+                pending.remove(spec)
+                failed.append(spec.index)
+    frames += _drain(progress)
+    bar.close()
+    elapsed = time.monotonic() - start
+    summary = {"store": str(store), "episodes": len(specs), "ran": len(todo) - len(failed),
+               "failed": failed, "frames": frames, "seconds": round(elapsed, 1),
+               "frames_per_s": round(frames / elapsed, 2) if elapsed > 0 else None}
+    print(f"collect: ran {summary['ran']} episodes, {frames} frames in {elapsed:.1f} s "
+          f"({summary['frames_per_s']} frames/s)", flush=True)
+    if failed:
+        raise SystemExit(f"error: episodes {failed} failed {MAX_ATTEMPTS} times; "
+                         "see the messages above, then rerun the same command")
+    return summary
+
+
+def _drain(progress) -> int:
+    total = 0
+    while True:
+        try:
+            total += progress.get_nowait()
+        except queue.Empty:
+            return total
+
+
+def print_validation(store_dir: str) -> int:
+    """Prints a store's validation report; returns the exit code (1 if anything is wrong)."""
+    try:
+        report = episode_store.validate_store(store_dir)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{store_dir}: {len(report['valid'])} valid episodes, {report['steps']} steps; "
+          f"{len(report['corrupt'])} corrupt, {len(report['partial'])} partial")
+    for name, problems in report["corrupt"].items():
+        print(f"  corrupt {name}: {'; '.join(problems)}")
+    for name in report["partial"]:
+        print(f"  partial {name} (an interrupted write; collect removes it on resume)")
+    schedule = Path(store_dir) / SCHEDULE_FILE
+    if schedule.exists():
+        with open(schedule) as f:
+            expected = len(json.load(f)["episodes"])
+        missing = expected - len(report["valid"]) - len(report["corrupt"])
+        print(f"  schedule: {expected} episodes, {max(missing, 0)} not collected yet")
+    return 1 if report["corrupt"] or report["partial"] else 0

@@ -1,0 +1,347 @@
+"""SuperTuxKart (pystk2 0.4.0) as a Gymnasium environment: one kart, what the kart sees.
+
+    env = gymnasium.make("jaxkart/SuperTuxKart-v0", track="lighthouse", laps=1)
+    obs, info = env.reset(seed=1234)
+    obs, reward, terminated, truncated, info = env.step(action)
+
+Observation: {"image": uint8 [96, 128, 3] (the game's own frame after the step; zeros when
+render=False), "velocity": float32 [3] (world frame), "rotation": float32 [4] (quaternion)}.
+Action: {"steer": [-1, 1], "acceleration": [0, 1], "drift": {0, 1}, "brake": {0, 1}}.
+Reward: -1 per step, plus every metre of new best progress along the track (paid once).
+
+Aligned steps: the action passed to `step` is applied by the game in that step, and the
+observation `step` returns is the state after it (the reference lagged by one tick).
+
+`info` carries privileged state for controllers and bookkeeping, never part of the observation:
+"aim" (the exact aim point (x, y) in [-1, 1] from the track's centre line), "speed",
+"distance", "steps", "return", "rescues", "finished", "finish_time", and for the game AI
+"ai_action" (the action the AI took this step).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from jaxkart import game
+
+IMAGE_SHAPE = (96, 128, 3)
+ENV_ID = "jaxkart/SuperTuxKart-v0"
+RESCUE_SPEED = 1.0  # m/s: slower than this ...
+RESCUE_INTERVAL = 30  # ... more than this many steps after the last rescue (or the start)
+AIM_LOOKAHEAD = 15.0  # metres along the centre line
+AIM_ANGLE_SCALE = math.radians(45.0)  # angle that maps to aim x = +-1
+
+_TRACKS: list[str] | None = None
+
+
+def list_tracks() -> list[str]:
+    """The tracks the installed game has (pystk2 must be initialised)."""
+    global _TRACKS
+    if _TRACKS is None:
+        import pystk2
+
+        _TRACKS = sorted(pystk2.list_tracks())
+    return _TRACKS
+
+
+def observation_space(image_shape=IMAGE_SHAPE) -> spaces.Dict:
+    return spaces.Dict({
+        "image": spaces.Box(0, 255, image_shape, np.uint8),
+        "velocity": spaces.Box(-1e3, 1e3, (3,), np.float32),
+        "rotation": spaces.Box(-1.0, 1.0, (4,), np.float32),
+    })
+
+
+def action_space() -> spaces.Dict:
+    return spaces.Dict({
+        "steer": spaces.Box(-1.0, 1.0, (), np.float32),
+        "acceleration": spaces.Box(0.0, 1.0, (), np.float32),
+        "drift": spaces.Discrete(2),
+        "brake": spaces.Discrete(2),
+    })
+
+
+class SuperTuxKartEnv(gym.Env):
+    """One race of one kart. See the module docstring for spaces, reward and info.
+
+    Args:
+      track: any track of `list_tracks()`.
+      laps: laps to finish (terminated when the game says the kart finished them).
+      render: draw and return images (needs Xvfb + Mesa); False runs the game without
+        graphics, thousands of steps per second, with zero images.
+      max_steps: truncate after this many steps (None: never).
+      controller: "agent" (actions come from `step`) or "ai" (the game's AI drives; the
+        action passed to `step` is ignored and the AI's is returned in info["ai_action"]).
+      difficulty: the race difficulty (0-2). It sets the AI's level (0: no items) AND the top
+        speed of every kart, the player's too (lighthouse coach: 609 steps at 0, 427 at 2), so
+        compare controllers at one difficulty only.
+      kart: kart model name (None: the game's default).
+      rescue: rescue a stuck kart (speed < 1 m/s for more than 30 steps after the start or the
+        last rescue), as the reference environment did; the agent never rescues itself.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, track: str = "lighthouse", laps: int = 1, render: bool = True,
+                 max_steps: int | None = 1500, controller: str = "agent", difficulty: int = 0,
+                 kart: str | None = None, rescue: bool = True, render_mode: str | None = None,
+                 image_shape: tuple[int, int, int] = IMAGE_SHAPE):
+        if controller not in ("agent", "ai"):
+            raise ValueError(f"controller must be 'agent' or 'ai', not {controller!r}")
+        if laps < 1:
+            raise ValueError(f"laps must be >= 1, not {laps}")
+        self.track, self.laps, self.render_images = track, int(laps), bool(render)
+        self.max_steps, self.controller, self.difficulty = max_steps, controller, difficulty
+        self.kart, self.rescue, self.render_mode = kart, rescue, render_mode
+        self.image_shape = tuple(image_shape)
+        self.observation_space = observation_space(self.image_shape)
+        self.action_space = action_space()
+        self._race = None
+        self._closed = False
+        self._evicted_error = None
+        game.init_game(self.render_images, self.image_shape[1], self.image_shape[0])
+        tracks = list_tracks()
+        if track not in tracks:
+            raise ValueError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
+        import pystk2
+
+        self._pystk2 = pystk2
+        self._state = pystk2.WorldState()
+        self._track_info = None
+        self._last_image = np.zeros(self.image_shape, np.uint8)
+
+    # --- Gymnasium API -------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self._closed:
+            raise RuntimeError("reset() on a closed environment")
+        pystk2 = self._pystk2
+        race_seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else int(seed)
+        self._stop_race()
+        game.take_race(self)
+        self._evicted_error = None
+        config = pystk2.RaceConfig(track=self.track, laps=self.laps, num_kart=1, seed=race_seed,
+                                   difficulty=self.difficulty)
+        player = config.players[0]
+        player.controller = (pystk2.PlayerConfig.Controller.AI_CONTROL if self.controller == "ai"
+                             else pystk2.PlayerConfig.Controller.PLAYER_CONTROL)
+        if self.kart is not None:
+            player.kart = self.kart
+        self._race = pystk2.Race(config)
+        self._race.start()
+        # One tick of the countdown (the kart cannot move yet) so o_0 is a game frame, not the
+        # loading screen.
+        self._race.step() if self.controller == "ai" else self._race.step(pystk2.Action())
+        if self._track_info is None:
+            self._track_info = _TrackGeometry(pystk2)
+        self._state.update()
+        self._steps = 0
+        self._return = 0.0
+        self._best_progress = 0.0
+        self._rescues = 0
+        self._moving_since = None  # step at which the kart could first move (after countdown)
+        self._last_rescue = None
+        self._finished = False
+        self._race_seed = race_seed
+        obs = self._observation(read_image=True)
+        return obs, self._info()
+
+    def step(self, action):
+        if self._evicted_error is not None:
+            raise game.GameSetupError(self._evicted_error)
+        if self._race is None:
+            raise RuntimeError("step() before reset()")
+        pystk2 = self._pystk2
+        kart = self._state.karts[0]
+        rescue_now = self._should_rescue(kart)
+        if self.controller == "ai":
+            if rescue_now:
+                self._race.step(pystk2.Action(rescue=True))
+            else:
+                self._race.step()
+            taken = self._race.get_kart_action(0)
+            ai_action = _action_dict(taken)
+        else:
+            self._race.step(self._to_pystk_action(action, rescue_now))
+            ai_action = None
+        self._steps += 1
+        self._state.update()
+        kart = self._state.karts[0]
+        if self._moving_since is None and self._can_move():
+            self._moving_since = self._steps
+        progress = max(float(kart.overall_distance), 0.0) if kart.finished_laps >= 0 else 0.0
+        reward = -1.0
+        if progress > self._best_progress:
+            reward += progress - self._best_progress
+            self._best_progress = progress
+        self._return += reward
+        self._finished = bool(kart.has_finished_race) or kart.finished_laps >= self.laps
+        terminated = self._finished
+        truncated = (not terminated and self.max_steps is not None
+                     and self._steps >= self.max_steps)
+        obs = self._observation(read_image=True)
+        info = self._info()
+        if ai_action is not None:
+            info["ai_action"] = ai_action
+        return obs, float(reward), terminated, bool(truncated), info
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._last_image.copy()
+        return None
+
+    def close(self):
+        if not self._closed:
+            self._stop_race()
+            game.release_game(self)
+            self._closed = True
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # --- internals ---------------------------------------------------------------------
+
+    def _evicted(self):
+        self._stop_race()
+        self._evicted_error = (
+            "a second SuperTuxKart environment started a race in this process and stopped this "
+            "one's (pystk2 runs one race per process): use one environment per process, e.g. "
+            "jaxkart.env.make_vector_env(num_envs, ...)")
+
+    def _stop_race(self):
+        if self._race is not None:
+            self._race.stop()
+            self._race = None
+
+    def _can_move(self) -> bool:
+        phase = self._state.phase
+        phases = self._pystk2.WorldState.Phase
+        return phase in (phases.GO_PHASE, phases.MUSIC_PHASE, phases.RACE_PHASE)
+
+    def _should_rescue(self, kart) -> bool:
+        if not self.rescue or self._moving_since is None:
+            return False  # never during the countdown: the kart cannot move yet
+        last = self._last_rescue if self._last_rescue is not None else self._moving_since
+        if self._steps - last > RESCUE_INTERVAL and np.linalg.norm(kart.velocity) < RESCUE_SPEED:
+            self._last_rescue = self._steps
+            self._rescues += 1
+            return True
+        return False
+
+    def _to_pystk_action(self, action, rescue: bool):
+        action = action or {}
+        steer = float(np.clip(np.asarray(action.get("steer", 0.0)), -1.0, 1.0))
+        accel = float(np.clip(np.asarray(action.get("acceleration", 0.0)), 0.0, 1.0))
+        return self._pystk2.Action(steer=steer, acceleration=accel,
+                                   drift=bool(int(np.asarray(action.get("drift", 0)))),
+                                   brake=bool(int(np.asarray(action.get("brake", 0)))),
+                                   rescue=rescue)
+
+    def _observation(self, read_image: bool) -> dict:
+        kart = self._state.karts[0]
+        if self.render_images and read_image:
+            self._last_image = read_frame(self.image_shape)
+        return {
+            "image": self._last_image.copy(),
+            "velocity": np.array(kart.velocity, np.float32),
+            "rotation": np.clip(np.array(kart.rotation, np.float32), -1.0, 1.0),
+        }
+
+    def _info(self) -> dict:
+        kart = self._state.karts[0]
+        return {
+            "aim": self._track_info.aim_point(kart),
+            "speed": float(np.linalg.norm(kart.velocity)),
+            "distance": float(self._best_progress),
+            "steps": self._steps,
+            "return": float(self._return),
+            "rescues": self._rescues,
+            "finished": self._finished,
+            "finish_time": float(kart.finish_time) if self._finished else None,
+            "race_seed": self._race_seed,
+        }
+
+
+def read_frame(image_shape=IMAGE_SHAPE) -> np.ndarray:
+    """The frame the game just drew (back buffer), uint8 [H, W, 3], top row first."""
+    from OpenGL import GL
+
+    height, width = image_shape[0], image_shape[1]
+    GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+    data = GL.glReadPixels(0, 0, width, height, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
+    return np.frombuffer(data, np.uint8).reshape(height, width, 3)[::-1].copy()
+
+
+def _action_dict(action) -> dict:
+    return {"steer": float(action.steer), "acceleration": float(action.acceleration),
+            "drift": int(bool(action.drift)), "brake": int(bool(action.brake))}
+
+
+class _TrackGeometry:
+    """The track's centre line, for the exact aim point (no learned model needed)."""
+
+    def __init__(self, pystk2):
+        track = pystk2.Track()
+        track.update()
+        self.length = float(track.length)
+        nodes = np.asarray(track.path_nodes, np.float64)  # [N, 2, 3] segment start/end points
+        dist = np.asarray(track.path_distance, np.float64)  # [N, 2] distance of start/end
+        self.starts, self.ends = nodes[:, 0], nodes[:, 1]
+        self.d0, self.d1 = dist[:, 0], dist[:, 1]
+
+    def point_at(self, distance: float) -> np.ndarray:
+        """The centre-line point `distance` metres down the track (wraps around)."""
+        d = distance % self.length
+        inside = np.nonzero((self.d0 <= d) & (d <= self.d1))[0]
+        i = int(inside[0]) if len(inside) else int(np.argmin(np.abs(self.d0 - d)))
+        span = max(self.d1[i] - self.d0[i], 1e-6)
+        frac = float(np.clip((d - self.d0[i]) / span, 0.0, 1.0))
+        return self.starts[i] + frac * (self.ends[i] - self.starts[i])
+
+    def aim_point(self, kart, lookahead: float = AIM_LOOKAHEAD) -> np.ndarray:
+        """(x, y) in [-1, 1]: angles to the point `lookahead` m ahead in the kart's frame.
+
+        x is the horizontal angle (positive: to the right) and y the vertical angle, both
+        divided by 45 degrees; the reference's coach heuristic reads x.
+        """
+        location = np.asarray(kart.location, np.float64)
+        forward = np.asarray(kart.front, np.float64) - location
+        target = self.point_at(float(kart.distance_down_track) + lookahead) - location
+        f = np.array([forward[0], 0.0, forward[2]])
+        norm = np.linalg.norm(f)
+        if norm < 1e-6:
+            return np.zeros(2, np.float32)
+        f /= norm
+        right = np.array([f[2], 0.0, -f[0]])  # STK is left-handed: X right, Y up, Z forward
+        ahead, side = float(target @ f), float(target @ right)
+        flat = math.hypot(ahead, side)
+        aim_x = math.atan2(side, ahead) / AIM_ANGLE_SCALE
+        aim_y = math.atan2(float(target[1]), max(flat, 1e-6)) / AIM_ANGLE_SCALE
+        return np.clip(np.array([aim_x, aim_y], np.float32), -1.0, 1.0)
+
+
+def make_vector_env(num_envs: int, **env_kwargs) -> gym.vector.AsyncVectorEnv:
+    """`num_envs` environments, each in its own process (pystk2 runs one race per process)."""
+    return gym.vector.AsyncVectorEnv(
+        [functools.partial(_make_registered, **env_kwargs) for _ in range(num_envs)],
+        context="spawn")
+
+
+def _make_registered(**env_kwargs) -> gym.Env:
+    register()  # in a spawned worker process nothing has registered the id yet
+    return gym.make(ENV_ID, **env_kwargs)
+
+
+def register() -> None:
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="jaxkart.env:SuperTuxKartEnv",
+                     disable_env_checker=False)

@@ -1,0 +1,374 @@
+"""Episodes on disk -> fixed-shape numpy batches with a mask, through a grain pipeline.
+
+Two kinds of example:
+
+- sequences for the Decision Transformer: `length` consecutive steps of one episode (the whole
+  episode, or a K-step window), padded to `length` with `mask` False on the padding::
+
+      images          uint8   [L, 96, 128, 3]   (or image_embeddings float32 [L, D], frozen encoder)
+      velocity        float32 [L, 3]
+      rotation        float32 [L, 4]
+      actions         float32 [L, 4]            steer, acceleration, drift, brake
+      returns_to_go   float32 [L]               from the store (raw, unscaled)
+      timesteps       int32   [L]               step index within the episode
+      mask            bool    [L]               True on real steps
+
+- single frames for the autoencoder: `images` uint8 [96, 128, 3] and `mask` bool [].
+
+Batches stack examples on a new leading axis. Shapes never change, so a jitted step compiles
+once: training batches drop the remainder of the (infinitely repeated) stream, evaluation
+batches are padded with fully masked examples.
+
+The split into training and validation episodes is fixed by a seed and never depends on the
+order episodes were collected in beyond their sorted names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+
+import grain
+import numpy as np
+
+from jaxkart import episode_store
+
+SEQUENCE_KEYS = ("velocity", "rotation", "actions", "returns_to_go")
+
+
+class DataError(ValueError):
+    """The episode store cannot give what the config asks for (a clear, one-line reason)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeRef:
+    """Where one episode lives and how long it is; small and picklable (worker processes)."""
+
+    store: str
+    name: str
+    steps: int
+    drift: bool | None = None
+
+    @property
+    def path(self) -> Path:
+        return Path(self.store) / self.name
+
+    @property
+    def key(self) -> str:
+        """A name unique across stores (for the embedding cache)."""
+        digest = hashlib.sha1(os.path.abspath(self.store).encode()).hexdigest()[:8]
+        return f"{digest}_{self.name}"
+
+
+def parse_stores(stores: str | Sequence[str]) -> list[str]:
+    """`"a,b"` or `["a", "b"]` -> ["a", "b"] (empty entries dropped)."""
+    if isinstance(stores, str):
+        stores = stores.split(",")
+    return [s.strip() for s in stores if s and s.strip()]
+
+
+def list_episodes(stores: str | Sequence[str], episode_filter: str = "all",
+                  need_images: bool = True) -> list[EpisodeRef]:
+    """The finished episodes of one or more stores, in store order then name order.
+
+    episode_filter: "all", "drift" or "nodrift" (by the episode's meta `drift` flag).
+    """
+    stores = parse_stores(stores)
+    if not stores:
+        raise DataError("no episode store given: set --config.data.store=PATH[,PATH...]")
+    if episode_filter not in ("all", "drift", "nodrift"):
+        raise DataError(f"data.episode_filter must be all, drift or nodrift, not {episode_filter!r}")
+    episodes = []
+    for store_dir in stores:
+        try:
+            store = episode_store.EpisodeStore(store_dir)
+        except FileNotFoundError as e:
+            raise DataError(str(e)) from None
+        for episode in store:
+            drift = episode.meta.get("drift")
+            if episode_filter == "drift" and drift is False:
+                continue
+            if episode_filter == "nodrift" and drift is not False:
+                continue
+            if need_images and not episode.has_images:
+                raise DataError(f"episode {episode.path} has no images; training needs them")
+            episodes.append(EpisodeRef(str(store_dir), episode.name, len(episode),
+                                       None if drift is None else bool(drift)))
+    if not episodes:
+        raise DataError(f"no finished episodes ({episode_filter}) in {','.join(stores)}")
+    return episodes
+
+
+def split_episodes(episodes: Sequence[EpisodeRef], val_fraction: float,
+                   seed: int) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
+    """Episode-level split: a seeded permutation, the first round(n * val_fraction) validate.
+
+    At least one episode goes to each side when there are two or more. Both lists keep the
+    episodes' original order.
+    """
+    n = len(episodes)
+    if n < 2:
+        raise DataError(f"need at least 2 episodes for a train/validation split, found {n}")
+    num_val = min(max(int(round(n * val_fraction)), 1), n - 1)
+    order = np.random.default_rng(seed).permutation(n)
+    val = set(order[:num_val].tolist())
+    return ([e for i, e in enumerate(episodes) if i not in val],
+            [e for i, e in enumerate(episodes) if i in val])
+
+
+# ----------------------------------------------------------------------------------------------
+# Which steps each example holds: (episode index, start, stop), stop - start <= length.
+
+def episode_windows(episodes: Sequence[EpisodeRef], length: int,
+                    long_episodes: str = "error") -> list[tuple[int, int, int]]:
+    """One window per episode covering all of it (whole-episode context)."""
+    windows = []
+    for i, episode in enumerate(episodes):
+        if episode.steps > length:
+            if long_episodes == "error":
+                raise DataError(
+                    f"episode {episode.path} has {episode.steps} steps, more than the context "
+                    f"length {length}: raise --config.model.context_length or set "
+                    f"--config.data.long_episodes=truncate|skip")
+            if long_episodes == "skip":
+                continue
+        windows.append((i, 0, min(episode.steps, length)))
+    if not windows:
+        raise DataError(f"every episode is longer than the context length {length}")
+    return windows
+
+
+def sliding_windows(episodes: Sequence[EpisodeRef], length: int) -> list[tuple[int, int, int]]:
+    """Every window ending at each step t: steps [max(0, t - length + 1), t + 1).
+
+    Windows near the start are shorter than `length` (padded), as at inference time. Sampling
+    these uniformly samples episodes in proportion to their length, as the original DT does.
+    """
+    return [(i, max(0, t - length + 1), t + 1)
+            for i, episode in enumerate(episodes) for t in range(episode.steps)]
+
+
+def tiled_windows(episodes: Sequence[EpisodeRef], length: int) -> list[tuple[int, int, int]]:
+    """Non-overlapping windows covering each step exactly once (for validation)."""
+    return [(i, start, min(start + length, episode.steps))
+            for i, episode in enumerate(episodes) for start in range(0, episode.steps, length)]
+
+
+def frame_index(episodes: Sequence[EpisodeRef]) -> list[tuple[int, int]]:
+    """(episode index, step) of every frame."""
+    return [(i, t) for i, episode in enumerate(episodes) for t in range(episode.steps)]
+
+
+# ----------------------------------------------------------------------------------------------
+# grain sources. They hold paths only and open episodes lazily, so they pickle cheaply into
+# worker processes (a memory-mapped array would pickle as its whole contents).
+
+class _LazyEpisodes:
+    def __init__(self, episodes: Sequence[EpisodeRef]):
+        self.episodes = list(episodes)
+        self._open: dict[int, episode_store.Episode] = {}
+
+    def __getstate__(self):
+        return {"episodes": self.episodes}
+
+    def __setstate__(self, state):
+        self.__init__(state["episodes"])
+
+    def episode(self, index: int) -> episode_store.Episode:
+        if index not in self._open:
+            self._open[index] = episode_store.Episode.open(self.episodes[index].path)
+        return self._open[index]
+
+
+class SequenceSource(_LazyEpisodes):
+    """Random-access source of padded sequences (see the module docstring).
+
+    windows: (episode index, start, stop) per example. pad_side "right" puts the steps first and
+    padding after (causal attention never sees it); "left" puts padding first, as the original
+    DT's evaluation does with a short history. image_source: "images" (uint8 frames), or a
+    mapping / directory of cached embeddings keyed by EpisodeRef.key (float32 [T, D]).
+    """
+
+    def __init__(self, episodes: Sequence[EpisodeRef], windows: Sequence[tuple[int, int, int]],
+                 length: int, pad_side: str = "right",
+                 embeddings: Mapping[str, np.ndarray] | str | None = None):
+        super().__init__(episodes)
+        if pad_side not in ("left", "right"):
+            raise DataError(f"data.pad_side must be left or right, not {pad_side!r}")
+        self.windows = [tuple(map(int, w)) for w in windows]
+        self.length = int(length)
+        self.pad_side = pad_side
+        self.embeddings = embeddings
+
+    def __getstate__(self):
+        return {"episodes": self.episodes, "windows": self.windows, "length": self.length,
+                "pad_side": self.pad_side, "embeddings": self.embeddings}
+
+    def __setstate__(self, state):
+        self.__init__(**state)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def _image_features(self, index: int, start: int, stop: int) -> tuple[str, np.ndarray]:
+        if self.embeddings is None:
+            return "images", self.episode(index).images[start:stop]
+        key = self.episodes[index].key
+        if isinstance(self.embeddings, str):
+            table = np.load(os.path.join(self.embeddings, f"{key}.npy"), mmap_mode="r")
+        else:
+            table = self.embeddings[key]
+        return "image_embeddings", np.asarray(table[start:stop], np.float32)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        index, start, stop = self.windows[i]
+        episode = self.episode(index)
+        steps = stop - start
+        offset = 0 if self.pad_side == "right" else self.length - steps
+        where = slice(offset, offset + steps)
+
+        def padded(value: np.ndarray, dtype) -> np.ndarray:
+            out = np.zeros((self.length, *value.shape[1:]), dtype)
+            out[where] = value
+            return out
+
+        image_key, image_value = self._image_features(index, start, stop)
+        example = {image_key: padded(image_value, image_value.dtype)}
+        for key in SEQUENCE_KEYS:
+            example[key] = padded(episode.array(key)[start:stop], np.float32)
+        example["timesteps"] = padded(np.arange(start, stop, dtype=np.int32), np.int32)
+        example["mask"] = padded(np.ones(steps, bool), bool)
+        return example
+
+
+class FrameSource(_LazyEpisodes):
+    """Random-access source of single frames {images uint8 [H, W, 3], mask bool []}."""
+
+    def __init__(self, episodes: Sequence[EpisodeRef]):
+        super().__init__(episodes)
+        self.frames = frame_index(self.episodes)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        index, t = self.frames[i]
+        return {"images": np.array(self.episode(index).images[t]), "mask": np.array(True)}
+
+
+class HorizontalFlip(grain.transforms.RandomMap):
+    """Mirrors a frame left-right with probability 1/2 (autoencoder augmentation)."""
+
+    def random_map(self, example, rng: np.random.Generator):
+        if rng.random() < 0.5:
+            example = dict(example, images=np.ascontiguousarray(example["images"][:, ::-1]))
+        return example
+
+
+class PaddedBatch:
+    """grain batch_fn: stacks examples and pads to `batch_size` with zero, fully masked ones."""
+
+    def __init__(self, batch_size: int):
+        self.batch_size = batch_size
+
+    def __call__(self, examples: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        batch = {}
+        for key in examples[0]:
+            stacked = np.stack([e[key] for e in examples])
+            pad = np.zeros((self.batch_size - len(examples), *stacked.shape[1:]), stacked.dtype)
+            batch[key] = np.concatenate([stacked, pad])
+        return batch
+
+
+# ----------------------------------------------------------------------------------------------
+# From a config to sources and iterators.
+
+@dataclasses.dataclass
+class Splits:
+    """The training and validation sources of one run, and the episodes behind them."""
+
+    train: SequenceSource | FrameSource
+    val: SequenceSource | FrameSource
+    train_episodes: list[EpisodeRef]
+    val_episodes: list[EpisodeRef]
+
+
+def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
+    """The config's episodes (data.store, data.episode_filter) split by data.split_seed."""
+    episodes = list_episodes(config.data.store, config.data.episode_filter)
+    return split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
+
+
+def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:
+    """Sources for config.task: "autoencoder" (frames) or "dt" (sequences)."""
+    train_episodes, val_episodes = episode_splits(config)
+    if config.task == "autoencoder":
+        return Splits(FrameSource(train_episodes), FrameSource(val_episodes),
+                      train_episodes, val_episodes)
+    length = config.model.context_length
+    max_steps = max(e.steps for e in train_episodes + val_episodes)
+    if config.data.window == "episode":
+        if config.data.long_episodes not in ("error", "truncate", "skip"):
+            raise DataError(f"data.long_episodes must be error, truncate or skip, "
+                            f"not {config.data.long_episodes!r}")
+        train_windows = episode_windows(train_episodes, length, config.data.long_episodes)
+        val_windows = episode_windows(val_episodes, length, config.data.long_episodes)
+        max_steps = min(max_steps, length)
+    elif config.data.window == "sliding":
+        train_windows = sliding_windows(train_episodes, length)
+        val_windows = tiled_windows(val_episodes, length)
+    else:
+        raise DataError(f"data.window must be episode or sliding, not {config.data.window!r}")
+    if max_steps > config.model.max_timestep:
+        raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
+                        f"{config.model.max_timestep}: raise --config.model.max_timestep")
+    make = lambda episodes, windows: SequenceSource(  # noqa: E731
+        episodes, windows, length, config.data.pad_side, embeddings)
+    return Splits(make(train_episodes, train_windows), make(val_episodes, val_windows),
+                  train_episodes, val_episodes)
+
+
+def train_dataset(source, *, batch_size: int, seed: int, horizontal_flip: bool = False,
+                  num_epochs: int | None = None, num_workers: int = 0,
+                  prefetch_buffer_size: int = 2) -> grain.IterDataset:
+    """Shuffled (reshuffled each epoch by `seed`), batched, prefetched training batches.
+
+    Infinite unless num_epochs is given; the last partial batch of the stream is dropped so
+    every batch has `batch_size` examples. num_workers > 0 reads in that many worker processes
+    (the calling script needs an `if __name__ == "__main__"` guard).
+    """
+    if len(source) < batch_size:
+        raise DataError(f"the training split has {len(source)} examples, fewer than the batch "
+                        f"size {batch_size}")
+    dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs)
+    if horizontal_flip:
+        dataset = dataset.random_map(HorizontalFlip(), seed=seed + 1)
+    dataset = dataset.batch(batch_size, drop_remainder=True)
+    iter_dataset = dataset.to_iter_dataset(
+        grain.ReadOptions(num_threads=max(1, prefetch_buffer_size),
+                          prefetch_buffer_size=max(1, prefetch_buffer_size)))
+    if num_workers > 0:
+        iter_dataset = iter_dataset.mp_prefetch(grain.MultiprocessingOptions(
+            num_workers=num_workers, per_worker_buffer_size=prefetch_buffer_size))
+    return iter_dataset
+
+
+def eval_batches(source, *, batch_size: int, max_batches: int = 0) -> Iterator[dict]:
+    """Every example of `source` once, in order, in padded batches (in-process, deterministic)."""
+    dataset = grain.MapDataset.source(source).batch(
+        batch_size, drop_remainder=False, batch_fn=PaddedBatch(batch_size))
+    count = len(dataset) if max_batches <= 0 else min(max_batches, len(dataset))
+    for i in range(count):
+        yield dataset[i]
+
+
+def train_iterator(config, source) -> grain.DatasetIterator:
+    """The config's infinite training iterator (checkpointable: get_state / set_state)."""
+    return iter(train_dataset(
+        source, batch_size=config.data.batch_size, seed=config.data.shuffle_seed,
+        horizontal_flip=config.task == "autoencoder" and config.data.horizontal_flip,
+        num_workers=config.data.num_workers,
+        prefetch_buffer_size=config.data.prefetch_buffer_size))

@@ -1,0 +1,593 @@
+"""Training: train state, losses, the jitted train/validation steps, and the loop.
+
+One loop trains both tasks of config.task:
+  "autoencoder": frames -> AutoEncoder -> MSE against the frame (encoder pretraining);
+  "dt":          sequences -> DecisionTransformer -> MSE (steer, acceleration) and
+                 BCE-with-logits (drift, brake) for the predicted actions, masked.
+
+`train_step(state, batch, task)` and `eval_step(state, batch, task)` are module-level pure
+functions, jitted once per `Task` (a static, identity-hashed bundle of model, optimizer and
+loss settings). Batches are split over the devices of a 1-D mesh on their leading axis; the
+state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`, so a resumed run
+draws the same dropout masks as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxkart import checkpoints, input_pipeline, models
+from jaxkart import metrics as metrics_lib
+
+ACTION_NAMES = models.ACTION_NAMES
+TASKS = ("dt", "autoencoder")
+
+
+class ConfigError(ValueError):
+    """A config that cannot be trained as given (a clear, one-line reason)."""
+
+
+# Errors that mean "bad input", reported by train.py as one line with a nonzero exit.
+USER_ERRORS = (ConfigError, input_pipeline.DataError, checkpoints.CheckpointError)
+
+
+class TrainState(NamedTuple):
+    """Everything a step changes: a small immutable pytree (what a checkpoint holds)."""
+
+    step: jax.Array  # int32 [], optimizer steps taken
+    params: Any  # the model's trainable parameters
+    batch_stats: Any  # BatchNorm running statistics
+    opt_state: Any  # optax state (AdamW moments, clipping has none)
+    rng: jax.Array  # uint32 [2], base key; step t uses fold_in(rng, t)
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """Static settings of the jitted steps (built by `make_task`).
+
+    Compared and hashed by `key` alone (the config fields and devices it was built from), so
+    runs of the same config in one process share the compiled steps.
+    """
+
+    key: str  # what the rest is built from; the only field compared
+    kind: str  # "dt" or "autoencoder"
+    model: nn.Module  # DecisionTransformer or AutoEncoder
+    optimizer: optax.GradientTransformation
+    learning_rate: Callable[[jax.Array], jax.Array]  # the schedule (for logging)
+    loss_weights: tuple[tuple[str, float], ...]  # (name, weight) of each loss term
+    grayscale: bool = False  # autoencoder target in grayscale
+    replicated: NamedSharding | None = None  # sharding of the state
+    batch_sharding: NamedSharding | None = None  # sharding of batches (leading axis)
+
+    def __eq__(self, other):
+        return isinstance(other, Task) and self.key == other.key
+
+    def __hash__(self):
+        return hash(self.key)
+
+
+# ----------------------------------------------------------------------------------------------
+# Optimizer.
+
+def learning_rate_schedule(optim: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
+    """Linear warmup from 0 to optim.learning_rate, then constant or cosine decay to the end."""
+    peak, warmup = optim.learning_rate, max(int(optim.warmup_steps), 0)
+    if optim.schedule == "constant":
+        if warmup == 0:
+            return optax.constant_schedule(peak)
+        return optax.join_schedules(
+            [optax.linear_schedule(0.0, peak, warmup), optax.constant_schedule(peak)], [warmup])
+    if optim.schedule == "cosine":
+        return optax.warmup_cosine_decay_schedule(
+            0.0, peak, warmup, max(total_steps, warmup + 1),
+            end_value=peak * optim.end_learning_rate_fraction)
+    raise ConfigError(f"optim.schedule must be constant or cosine, not {optim.schedule!r}")
+
+
+def weight_decay_mask(params: Any) -> Any:
+    """True for the leaves that decay: Dense/Conv kernels; biases, norm scales and embedding
+    tables (`embedding`) do not."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: getattr(path[-1], "key", None) == "kernel", params)
+
+
+def make_optimizer(optim: ml_collections.ConfigDict,
+                   total_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """Gradient clipping by global norm, then AdamW with the schedule inside Adam's update."""
+    schedule = learning_rate_schedule(optim, total_steps)
+    parts = []
+    if optim.grad_clip_norm > 0:
+        parts.append(optax.clip_by_global_norm(optim.grad_clip_norm))
+    parts.append(optax.adamw(schedule, b1=optim.b1, b2=optim.b2, eps=optim.eps,
+                             weight_decay=optim.weight_decay, mask=weight_decay_mask))
+    return optax.chain(*parts), schedule
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses. Each term is returned as a masked sum and the mask count, so validation can add them
+# up over many batches exactly; a step's loss is sum / count.
+
+def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array],
+                 predict: Iterable[str]) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Masked sums of the per-step losses of the predicted actions, and the number of steps.
+
+    outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T].
+    MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
+    """
+    mask = batch["mask"].astype(bool)
+    actions = batch["actions"].astype(jnp.float32)
+    per_step = {
+        "steer": lambda: jnp.square(outputs["steer"] - actions[..., 0]),
+        "acceleration": lambda: jnp.square(outputs["acceleration"] - actions[..., 1]),
+        "drift": lambda: optax.sigmoid_binary_cross_entropy(outputs["drift_logit"],
+                                                            actions[..., 2]),
+        "brake": lambda: optax.sigmoid_binary_cross_entropy(outputs["brake_logit"],
+                                                            actions[..., 3]),
+    }
+    # where, not multiply: whatever the model computes under the mask (even inf) adds nothing.
+    sums = {name: jnp.sum(jnp.where(mask, per_step[name](), 0.0)) for name in predict}
+    return sums, jnp.sum(mask.astype(jnp.float32))
+
+
+def autoencoder_loss_sums(reconstruction: jax.Array, batch: Mapping[str, jax.Array],
+                          grayscale: bool) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Masked sum over frames of each frame's mean squared pixel error, and the frame count.
+
+    reconstruction [N, H, W, C] in [0, 1]; batch["images"] uint8 [N, H, W, 3], batch["mask"] [N].
+    """
+    target = models.to_model_input(batch["images"], grayscale)
+    per_frame = jnp.mean(jnp.square(reconstruction - target), axis=(1, 2, 3))
+    mask = batch["mask"].astype(bool)
+    return ({"reconstruction": jnp.sum(jnp.where(mask, per_frame, 0.0))},
+            jnp.sum(mask.astype(jnp.float32)))
+
+
+def _loss_sums(task: Task, outputs, batch):
+    if task.kind == "autoencoder":
+        return autoencoder_loss_sums(outputs, batch, task.grayscale)
+    return dt_loss_sums(outputs, batch, [name for name, _ in task.loss_weights])
+
+
+def _total(task: Task, sums: Mapping[str, jax.Array], count: jax.Array):
+    """(weighted total loss, {loss_<name>: mean}) from masked sums."""
+    denominator = jnp.maximum(count, 1.0)
+    means = {f"loss_{name}": sums[name] / denominator for name in sums}
+    total = sum(weight * means[f"loss_{name}"] for name, weight in task.loss_weights)
+    return total, means
+
+
+def _model_inputs(task: Task, batch):
+    return batch["images"] if task.kind == "autoencoder" else batch
+
+
+# ----------------------------------------------------------------------------------------------
+# The steps.
+
+@functools.partial(jax.jit, static_argnames="task", donate_argnames="state")
+def train_step(state: TrainState, batch: Mapping[str, jax.Array],
+               task: Task) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimizer step on `batch`; returns the new state and scalar metrics
+    (loss, loss_<action>, grad_norm, learning_rate)."""
+    if task.batch_sharding is not None:
+        batch = jax.lax.with_sharding_constraint(batch, task.batch_sharding)
+    dropout_rng = jax.random.fold_in(state.rng, state.step)
+
+    def loss_fn(params):
+        outputs, updates = task.model.apply(
+            {"params": params, "batch_stats": state.batch_stats}, _model_inputs(task, batch),
+            train=True, rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
+        sums, count = _loss_sums(task, outputs, batch)
+        loss, means = _total(task, sums, count)
+        return loss, (means, updates["batch_stats"])
+
+    (loss, (means, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = task.optimizer.update(grads, state.opt_state, state.params)
+    new_state = TrainState(step=state.step + 1, params=optax.apply_updates(state.params, updates),
+                           batch_stats=batch_stats, opt_state=opt_state, rng=state.rng)
+    if task.replicated is not None:
+        new_state = jax.lax.with_sharding_constraint(new_state, task.replicated)
+    metrics = {"loss": loss, **means, "grad_norm": optax.global_norm(grads),
+               "learning_rate": task.learning_rate(state.step)}
+    return new_state, metrics
+
+
+@functools.partial(jax.jit, static_argnames="task")
+def eval_step(state: TrainState, batch: Mapping[str, jax.Array],
+              task: Task) -> dict[str, jax.Array]:
+    """Validation on `batch` (eval-mode BatchNorm, no dropout): masked loss sums and `count`."""
+    if task.batch_sharding is not None:
+        batch = jax.lax.with_sharding_constraint(batch, task.batch_sharding)
+    outputs = task.model.apply({"params": state.params, "batch_stats": state.batch_stats},
+                               _model_inputs(task, batch), train=False)
+    sums, count = _loss_sums(task, outputs, batch)
+    return {**sums, "count": count}
+
+
+def summarize_eval(task: Task, totals: Mapping[str, float]) -> dict[str, float]:
+    """Added-up eval_step sums -> {loss, loss_<name>} means over every validation step."""
+    count = max(float(totals["count"]), 1.0)
+    means = {f"loss_{name}": float(totals[name]) / count for name, _ in task.loss_weights}
+    means["loss"] = sum(weight * means[f"loss_{name}"] for name, weight in task.loss_weights)
+    return means
+
+
+def evaluate(state: TrainState, task: Task, batches: Iterable[Mapping[str, np.ndarray]],
+             put: Callable = lambda b: b) -> dict[str, float]:
+    """The validation losses over all `batches` (each step weighs the same)."""
+    totals = None
+    for batch in batches:
+        sums = eval_step(state, put(batch), task)
+        totals = sums if totals is None else jax.tree.map(jnp.add, totals, sums)
+    if totals is None:
+        raise input_pipeline.DataError("the validation split gave no batches")
+    return summarize_eval(task, jax.device_get(totals))
+
+
+# ----------------------------------------------------------------------------------------------
+# Building a run: devices, task, state.
+
+def make_mesh(num_devices: int = 0) -> Mesh:
+    """A 1-D ("data",) mesh over the first `num_devices` local devices (0: all)."""
+    devices = jax.local_devices()
+    if num_devices < 0 or num_devices > len(devices):
+        raise ConfigError(f"num_devices={num_devices} but {len(devices)} local devices exist")
+    return Mesh(np.array(devices[:num_devices or len(devices)]), ("data",))
+
+
+def batch_putter(mesh: Mesh) -> Callable[[Mapping[str, np.ndarray]], dict[str, jax.Array]]:
+    """host batch -> global arrays split over the mesh on the leading (batch) axis."""
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    return lambda batch: jax.device_put(dict(batch), sharding)
+
+
+def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Task:
+    """The static part of the steps for config.task."""
+    model_config = ml_collections.FrozenConfigDict(config.model)
+    tx, schedule = make_optimizer(config.optim, config.train.steps)
+    if config.task == "autoencoder":
+        model = models.AutoEncoder(model_config)
+        weights = (("reconstruction", 1.0),)
+    else:
+        model = models.DecisionTransformer(model_config)
+        weights = tuple((name, float(config.loss.weights[name])) for name in ACTION_NAMES
+                        if name in config.model.predict)
+    replicated = batch_sharding = None
+    if mesh is not None:
+        replicated = NamedSharding(mesh, PartitionSpec())
+        batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
+    key = json.dumps({
+        "task": config.task, "model": checkpoints.config_to_dict(config.model),
+        "optim": checkpoints.config_to_dict(config.optim), "steps": config.train.steps,
+        "loss_weights": weights,
+        "devices": None if mesh is None else [d.id for d in mesh.devices.flat]}, sort_keys=True)
+    return Task(key=key, kind=config.task, model=model, optimizer=tx, learning_rate=schedule,
+                loss_weights=weights, grayscale=bool(config.model.grayscale),
+                replicated=replicated, batch_sharding=batch_sharding)
+
+
+def init_variables(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
+    """Freshly initialised {"params", "batch_stats"} of config.task's model."""
+    if config.task == "autoencoder":
+        images = jnp.zeros((1, *config.model.image_shape), jnp.uint8)
+        return dict(models.AutoEncoder(config.model).init(rng, images, train=False))
+    return dict(models.init_variables(config.model, rng))
+
+
+def _encoder_variables(variables: Mapping, source: str) -> dict:
+    params, batch_stats = variables.get("params", {}), variables.get("batch_stats", {})
+    if "encoder" not in params:
+        raise checkpoints.CheckpointError(f"the best checkpoint of {source} has no encoder")
+    return {"params": params["encoder"], "batch_stats": batch_stats.get("encoder", {})}
+
+
+def _without_encoder(variables: Mapping) -> dict:
+    return {k: {n: v for n, v in tree.items() if n != "encoder"} for k, tree in variables.items()}
+
+
+def initial_variables(config: ml_collections.ConfigDict,
+                      rng: jax.Array) -> tuple[dict, dict | None]:
+    """(trained variables, frozen encoder variables or None) at step 0.
+
+    Fresh, then overwritten by config.init_from (all variables of a DT's best checkpoint) and
+    config.init_encoder_from (the encoder of an AE's or DT's best checkpoint). With
+    model.frozen_encoder the encoder is not trained and is returned apart.
+    """
+    variables = init_variables(config, rng)
+    frozen = config.task == "dt" and config.model.frozen_encoder
+    encoder = None
+    if config.init_from:
+        _, loaded = checkpoints.load_for_inference(config.init_from, "best")
+        loaded = {k: loaded.get(k, {}) for k in ("params", "batch_stats")}
+        if frozen and "encoder" in loaded["params"]:
+            encoder = _encoder_variables(loaded, config.init_from)
+            loaded = _without_encoder(loaded)
+        checkpoints.require_same_structure(
+            variables, loaded, f"the best checkpoint of init_from={config.init_from}")
+        variables = loaded
+    if config.init_encoder_from:
+        _, loaded = checkpoints.load_for_inference(config.init_encoder_from, "best")
+        loaded_encoder = _encoder_variables(loaded, config.init_encoder_from)
+        expected = (_encoder_variables(variables, "the model") if not frozen else
+                    dict(models.Encoder(config.model).init(
+                        rng, jnp.zeros((1, *config.model.image_shape), jnp.uint8), train=False)))
+        checkpoints.require_same_structure(
+            expected, loaded_encoder,
+            f"the encoder of init_encoder_from={config.init_encoder_from}")
+        if frozen:
+            encoder = loaded_encoder
+        else:
+            variables = {k: {**variables[k], "encoder": loaded_encoder[k]}
+                         for k in ("params", "batch_stats")}
+    if frozen and encoder is None:
+        logging.warning("frozen encoder without init_encoder_from: using a random encoder")
+        encoder = dict(models.Encoder(config.model).init(
+            rng, jnp.zeros((1, *config.model.image_shape), jnp.uint8), train=False))
+    return variables, encoder
+
+
+def create_train_state(config: ml_collections.ConfigDict,
+                       task: Task) -> tuple[TrainState, dict | None]:
+    """(state at step 0, frozen encoder variables or None)."""
+    params_rng, dropout_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+    variables, encoder = initial_variables(config, params_rng)
+    params = variables["params"]
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                       batch_stats=variables.get("batch_stats", {}),
+                       opt_state=task.optimizer.init(params), rng=dropout_rng)
+    return state, encoder
+
+
+def inference_variables(state: TrainState, encoder: Mapping | None) -> dict:
+    """The variables a policy applies: the state's, with the frozen encoder put back in."""
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    if encoder is not None:
+        variables = {"params": {**state.params, "encoder": encoder["params"]},
+                     "batch_stats": {**state.batch_stats, "encoder": encoder["batch_stats"]}}
+    return variables
+
+
+# ----------------------------------------------------------------------------------------------
+# Frozen encoder: embeddings of every frame, computed once.
+
+def _fingerprint(tree: Any) -> str:
+    digest = hashlib.sha1()
+    for leaf in jax.tree.leaves(jax.device_get(tree)):
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    return digest.hexdigest()
+
+
+def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: Mapping,
+                       model_config, chunk: int = 256, cache_dir: str | None = None,
+                       progress: bool = False) -> dict[str, np.ndarray] | str:
+    """Eval-mode encoder embeddings float32 [T, D] of every frame of `episodes`.
+
+    Returns {EpisodeRef.key: array}, or with cache_dir the directory of `<key>.npy` files
+    (reused when they were made by the same encoder).
+    """
+    from jaxkart import episode_store
+
+    encode = jax.jit(functools.partial(models.encode_images, config=model_config))
+    variables = {"params": {"encoder": encoder["params"]},
+                 "batch_stats": {"encoder": encoder["batch_stats"]}}
+    fingerprint = _fingerprint(encoder)
+    if cache_dir is not None:
+        cache = Path(cache_dir)
+        cache.mkdir(parents=True, exist_ok=True)
+        info_file = cache / "encoder.json"
+        info = json.loads(info_file.read_text()) if info_file.exists() else {}
+        if info.get("fingerprint") != fingerprint:
+            for old in cache.glob("*.npy"):
+                old.unlink()
+            info_file.write_text(json.dumps({"fingerprint": fingerprint}))
+    table = {}
+    episodes = list(episodes)
+    for ref in _progress(episodes, progress, "embedding frames"):
+        if cache_dir is not None and (Path(cache_dir) / f"{ref.key}.npy").exists():
+            continue
+        images = episode_store.Episode.open(ref.path).images
+        out = np.empty((len(images), model_config.image_embed_dim), np.float32)
+        for start in range(0, len(images), chunk):
+            frames = np.asarray(images[start:start + chunk])
+            padded = np.zeros((chunk, *frames.shape[1:]), np.uint8)
+            padded[:len(frames)] = frames  # one shape: compiles once
+            out[start:start + len(frames)] = np.asarray(encode(variables, padded))[:len(frames)]
+        if cache_dir is None:
+            table[ref.key] = out
+        else:
+            tmp = Path(cache_dir) / f".{ref.key}.tmp.npy"
+            np.save(tmp, out)
+            os.replace(tmp, Path(cache_dir) / f"{ref.key}.npy")
+    return table if cache_dir is None else str(cache_dir)
+
+
+def _progress(items, enabled: bool, desc: str):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, leave=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Config checks.
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ConfigError on a config that cannot run (before anything is written)."""
+    if config.task not in TASKS:
+        raise ConfigError(f"task must be one of {TASKS}, not {config.task!r}")
+    predict = tuple(config.model.predict)
+    unknown = [p for p in predict if p not in ACTION_NAMES]
+    if unknown or not predict:
+        raise ConfigError(f"model.predict must be a non-empty subset of {ACTION_NAMES}, "
+                          f"not {predict}")
+    for name in predict:
+        if name not in config.loss.weights:
+            raise ConfigError(f"loss.weights has no weight for predicted action {name!r}")
+    if config.task == "autoencoder" and config.model.frozen_encoder:
+        raise ConfigError("the autoencoder trains the encoder: model.frozen_encoder must be False")
+    if config.task == "autoencoder" and (config.init_from or config.init_encoder_from):
+        raise ConfigError("init_from / init_encoder_from apply to task=dt only")
+    if config.init_from and config.init_encoder_from:
+        raise ConfigError("set init_from (all variables) or init_encoder_from, not both")
+    if config.embedding_cache not in ("memory", "disk"):
+        raise ConfigError(f"embedding_cache must be memory or disk, not {config.embedding_cache!r}")
+    for field in ("steps", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
+        if int(config.train[field]) <= 0:
+            raise ConfigError(f"train.{field} must be positive, not {config.train[field]}")
+    if config.data.batch_size <= 0:
+        raise ConfigError(f"data.batch_size must be positive, not {config.data.batch_size}")
+    devices = len(jax.local_devices()) if config.num_devices == 0 else config.num_devices
+    if config.data.batch_size % devices:
+        raise ConfigError(f"data.batch_size={config.data.batch_size} does not split over "
+                          f"{devices} devices: set --config.num_devices to a divisor")
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop.
+
+def _fetch_mean(history: list[dict]) -> dict[str, float]:
+    stacked = jax.device_get(history)
+    return {k: float(np.mean([h[k] for h in stacked])) for k in stacked[0]}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+    """Trains config.task into `workdir`, resuming from its latest checkpoint if it has one.
+
+    Writes checkpoints/ and best/ (see jaxkart.checkpoints), metrics.jsonl and
+    learning_curves.png. Returns the last validation metrics {"val/loss": ..., ...}.
+    """
+    if not workdir:
+        raise ConfigError("--workdir is required")
+    workdir = Path(workdir)
+    validate_config(config)
+    resume = checkpoints.check_workdir(workdir, config)
+
+    # --- devices, data, model: all checked before the workdir is written --------------------
+    mesh = make_mesh(config.num_devices)
+    put = batch_putter(mesh)
+    task = make_task(config, mesh)
+    state, encoder = create_train_state(config, task)
+    splits = input_pipeline.create_splits(config)
+    checkpoints.init_workdir(workdir, config)
+    if encoder is not None:  # the same splits, reading cached embeddings instead of images
+        cache_dir = str(workdir / "embeddings") if config.embedding_cache == "disk" else None
+        embeddings = compute_embeddings(splits.train_episodes + splits.val_episodes, encoder,
+                                        config.model, cache_dir=cache_dir,
+                                        progress=config.train.progress_bar)
+        splits = input_pipeline.create_splits(config, embeddings)
+    logging.info("%d training / %d validation episodes, %d / %d examples",
+                 len(splits.train_episodes), len(splits.val_episodes),
+                 len(splits.train), len(splits.val))
+
+    replicated = NamedSharding(mesh, PartitionSpec())
+    state = jax.device_put(state, replicated)
+    ckpt = checkpoints.Checkpoints(workdir, config.train.keep_checkpoints)
+    train_iter = input_pipeline.train_iterator(config, splits.train)
+    writer = metrics_lib.MetricsWriter(workdir / metrics_lib.METRICS_FILE)
+    best_val_loss, val_metrics = ckpt.best_val_loss(), {}
+
+    # --- resume ----------------------------------------------------------------------------
+    if resume and ckpt.latest_step() is not None:
+        restored, data_state, progress = ckpt.restore(checkpoints.abstract_like(
+            _checkpoint_tree(state, encoder)))
+        state, encoder = TrainState(**restored["state"]), restored["encoder"]
+        train_iter.set_state(data_state)
+        best_val_loss = min(best_val_loss, progress.get("best_val_loss", math.inf))
+        logging.info("resumed from step %d of %s", int(state.step), workdir)
+    start_step = int(state.step)
+    writer.truncate_after(start_step)
+
+    # --- train -----------------------------------------------------------------------------
+    total = config.train.steps
+    bar = None
+    if config.train.progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=start_step, desc=config.task, dynamic_ncols=True)
+    # Throughput counts the steps timed since interval_start; the first step of a process
+    # compiles, so timing starts at its end.
+    history, timed_steps, timesteps, interval_start = [], 0, 0.0, None
+    step = start_step
+    try:
+        while step < total:
+            batch = next(train_iter)
+            state, step_metrics = train_step(state, put(batch), task)
+            step += 1
+            history.append(step_metrics)
+            if interval_start is None:
+                jax.block_until_ready(step_metrics)
+                interval_start = time.perf_counter()
+            else:
+                timed_steps += 1
+                timesteps += float(np.sum(batch["mask"]))
+            if bar is not None:
+                bar.update(1)
+
+            if step % config.train.log_every == 0 or step == total:
+                means = _fetch_mean(history)
+                elapsed = max(time.perf_counter() - interval_start, 1e-9)
+                record = {f"train/{k}": v for k, v in means.items() if k != "learning_rate"}
+                record["perf/learning_rate"] = means["learning_rate"]
+                if timed_steps:
+                    record["perf/timesteps_per_s"] = timesteps / elapsed
+                    record["perf/steps_per_s"] = timed_steps / elapsed
+                writer.write(step, record)
+                if bar is not None and timed_steps:
+                    bar.set_postfix(loss=f"{means['loss']:.4f}",
+                                    ts_per_s=f"{record['perf/timesteps_per_s']:.0f}")
+                history, timed_steps, timesteps = [], 0, 0.0
+                interval_start = time.perf_counter()
+
+            if step % config.train.eval_every == 0 or step == total:
+                val = evaluate(state, task, input_pipeline.eval_batches(
+                    splits.val, batch_size=config.data.batch_size,
+                    max_batches=config.train.max_eval_batches), put)
+                val_metrics = {f"val/{k}": v for k, v in val.items()}
+                writer.write(step, val_metrics)
+                if val["loss"] < best_val_loss:
+                    best_val_loss = val["loss"]
+                    ckpt.save_best(step, inference_variables(state, encoder), config,
+                                   val["loss"])
+                metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+                if bar is not None:
+                    bar.write(f"step {step}: val/loss {val['loss']:.5f} (best {best_val_loss:.5f})")
+                interval_start = time.perf_counter()  # keep validation out of throughput
+            elif config.train.plot_every and step % config.train.plot_every == 0:
+                metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+
+            if step % config.train.checkpoint_every == 0 or step == total:
+                ckpt.save(step, _checkpoint_tree(state, encoder), train_iter.get_state(),
+                          config, {"best_val_loss": best_val_loss})
+    finally:
+        ckpt.wait()
+        ckpt.close()
+        if bar is not None:
+            bar.close()
+        if hasattr(train_iter, "close"):
+            train_iter.close()
+    if writer.path.exists():
+        metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+    return {**val_metrics, "step": step}
+
+
+def _checkpoint_tree(state: TrainState, encoder: Mapping | None) -> dict:
+    """What a full checkpoint stores: the train state and the frozen encoder (if any)."""
+    return {"state": state._asdict(), "encoder": encoder}

@@ -1,0 +1,359 @@
+"""Unit tests of jaxkart.models: shapes, causality, padding invariance, decoding, overfitting."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxkart import episode_store, models
+from tests.conftest import write_synthetic_store
+
+
+def tiny_config(**overrides):
+    """A model small enough to compile and train in seconds on 2 CPU cores."""
+    cfg = models.default_model_config()
+    cfg.image_shape = (32, 32, 3)
+    cfg.encoder_channels = (4, 8, 8, 16)
+    cfg.stem_channels = 4
+    cfg.image_embed_dim = 16
+    cfg.feature_dim = 16
+    cfg.embed_dim = 16
+    cfg.n_layers = 2
+    cfg.n_heads = 2
+    cfg.mlp_dim = 32
+    cfg.max_timestep = 64
+    cfg.context_length = 12
+    cfg.rtg_scale = 10.0
+    cfg.update(overrides)
+    return cfg
+
+
+def random_batch(cfg, b, t, seed=0):
+    """A random DT batch [b, t] of the real dtypes, every step real."""
+    rng = np.random.default_rng(seed)
+    batch = {
+        "images": rng.integers(0, 256, (b, t, *cfg.image_shape), dtype=np.uint8),
+        "velocity": rng.normal(0, 10, (b, t, 3)).astype(np.float32),
+        "rotation": rng.normal(0, 1, (b, t, 4)).astype(np.float32),
+        "actions": np.concatenate([rng.uniform(-1, 1, (b, t, 2)),
+                                   rng.integers(0, 2, (b, t, 2))], -1).astype(np.float32),
+        "returns_to_go": rng.normal(50, 20, (b, t)).astype(np.float32),
+        "timesteps": np.tile(np.arange(t, dtype=np.int32), (b, 1)),
+        "mask": np.ones((b, t), bool),
+    }
+    if cfg.frozen_encoder:
+        batch["image_embeddings"] = rng.normal(0, 1, (b, t, cfg.image_embed_dim)).astype(
+            np.float32)
+        del batch["images"]
+    return batch
+
+
+def trained_like_variables(cfg, seed=0):
+    """Initial variables with BatchNorm running stats moved off (0, 1) by a few train steps."""
+    model = models.DecisionTransformer(cfg)
+    variables = models.init_variables(cfg, jax.random.key(seed))
+    batch = random_batch(cfg, 2, 6, seed=seed + 100)
+    train_apply = jax.jit(lambda v, b, rng: model.apply(v, b, train=True, mutable=["batch_stats"],
+                                                        rngs={"dropout": rng}))
+    for i in range(2):
+        _, updates = train_apply(variables, batch, jax.random.key(i))
+        variables = {**variables, **updates}
+    return variables
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = tiny_config()
+    model = models.DecisionTransformer(cfg)
+    variables = trained_like_variables(cfg)
+    predict = jax.jit(functools.partial(model.apply, train=False))
+    return cfg, model, variables, predict
+
+
+def to_np(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+# -- shapes ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("grayscale", [False, True])
+def test_paper_sized_shapes(grayscale):
+    """Shapes of the paper-sized encoder, autoencoder and DT (traced, not compiled)."""
+    cfg = models.default_model_config()
+    cfg.grayscale = grayscale
+    images = jax.ShapeDtypeStruct((5, 96, 128, 3), jnp.uint8)
+    key = jax.random.key(0)
+    enc = models.Encoder(cfg)
+    enc_vars = jax.eval_shape(lambda x: enc.init(key, x, train=False), images)
+    assert jax.eval_shape(lambda v, x: enc.apply(v, x, train=False), enc_vars, images).shape == (
+        5, 128)
+    assert enc_vars["params"]["stem_conv"]["kernel"].shape == (7, 7, 1 if grayscale else 3, 16)
+    assert enc_vars["params"]["dense"]["kernel"].shape == (3 * 4 * 128, 128)
+    ae = models.AutoEncoder(cfg)
+    ae_vars = jax.eval_shape(lambda x: ae.init(key, x, train=False), images)
+    rec = jax.eval_shape(lambda v, x: ae.apply(v, x, train=False), ae_vars, images)
+    assert rec.shape == (5, 96, 128, 1 if grayscale else 3) and rec.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_paper_sized_dt_shapes(frozen):
+    cfg = models.default_model_config()
+    cfg.frozen_encoder = frozen
+    model = models.DecisionTransformer(cfg)
+    batch = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                   models.dummy_batch(cfg, 2, 7))
+    assert ("image_embeddings" in batch) == frozen and ("images" in batch) != frozen
+    variables = jax.eval_shape(lambda: models.init_variables(cfg, jax.random.key(0)))
+    assert set(variables) == {"params", "batch_stats"}
+    assert ("encoder" in variables["params"]) != frozen
+    out = jax.eval_shape(lambda v, b: model.apply(v, b, train=False), variables, batch)
+    assert set(out) == {"steer", "acceleration", "drift_logit", "brake_logit"}
+    assert all(o.shape == (2, 7) and o.dtype == jnp.float32 for o in out.values())
+
+
+def test_tiny_outputs_ranges(tiny):
+    cfg, _, variables, predict = tiny
+    out = to_np(predict(variables, random_batch(cfg, 3, 5)))
+    assert all(o.shape == (3, 5) and np.all(np.isfinite(o)) for o in out.values())
+    assert np.all(np.abs(out["steer"]) <= 1)
+    assert np.all((out["acceleration"] >= 0) & (out["acceleration"] <= 1))
+
+
+def test_autoencoder_runs_and_encode_images_matches():
+    cfg = tiny_config(grayscale=True)
+    ae = models.AutoEncoder(cfg)
+    images = np.random.default_rng(0).integers(0, 256, (4, *cfg.image_shape), dtype=np.uint8)
+    ae_vars = models.init_autoencoder_variables(cfg, jax.random.key(0))
+    rec, updates = jax.jit(lambda v, x: ae.apply(v, x, train=True, mutable=["batch_stats"]))(
+        ae_vars, images)
+    assert rec.shape == (4, 32, 32, 1) and np.all((rec >= 0) & (rec <= 1))
+    assert models.to_model_input(images, True).shape == rec.shape
+    encode = jax.jit(functools.partial(models.encode_images, config=cfg))
+    emb = encode(ae_vars, images.reshape(2, 2, *cfg.image_shape))
+    direct = jax.jit(functools.partial(ae.apply, method=models.AutoEncoder.encode))(ae_vars, images)
+    np.testing.assert_allclose(np.asarray(emb).reshape(4, -1), direct, rtol=1e-5, atol=1e-6)
+
+
+def test_frozen_encoder_with_images_equals_embeddings():
+    """Frozen DT: feeding images (policy path) = feeding encode_images(...) (training path)."""
+    cfg = tiny_config(frozen_encoder=True)
+    ae = models.AutoEncoder(cfg)
+    batch = random_batch(tiny_config(), 2, 4)
+    ae_vars = models.init_autoencoder_variables(cfg, jax.random.key(1))
+    dt_vars = models.init_variables(cfg, jax.random.key(2))
+    assert "encoder" not in dt_vars["params"]
+    merged = {k: {**dt_vars[k], "encoder": ae_vars[k]["encoder"]} for k in dt_vars}
+    predict = jax.jit(functools.partial(models.DecisionTransformer(cfg).apply, train=False))
+    from_images = predict(merged, batch)
+    encode = jax.jit(functools.partial(models.encode_images, config=cfg))
+    emb_batch = dict(batch, image_embeddings=encode(ae_vars, batch["images"]))
+    del emb_batch["images"]
+    from_emb = predict(dt_vars, emb_batch)
+    for k in from_emb:
+        np.testing.assert_allclose(from_images[k], from_emb[k], rtol=1e-5, atol=1e-6)
+
+
+# -- causality -------------------------------------------------------------------------------
+
+def perturb_step(batch, t, keys, seed=1):
+    rng = np.random.default_rng(seed)
+    out = {k: np.array(v) for k, v in batch.items()}
+    for key in keys:
+        noise = rng.normal(0, 5, out[key][:, t].shape)
+        if key == "images":
+            out[key][:, t] = rng.integers(0, 256, out[key][:, t].shape, dtype=np.uint8)
+        else:
+            out[key][:, t] = out[key][:, t] + noise.astype(np.float32)
+    return out
+
+
+@pytest.mark.parametrize("key", ["images", "velocity", "rotation", "returns_to_go", "actions"])
+def test_causal(tiny, key):
+    """Changing step t+1's inputs changes no prediction at steps <= t (eval mode)."""
+    cfg, _, variables, predict = tiny
+    batch = random_batch(cfg, 2, 8)
+    t = 4
+    base = to_np(predict(variables, batch))
+    changed = to_np(predict(variables, perturb_step(batch, t + 1, [key])))
+    for name in base:
+        np.testing.assert_allclose(changed[name][:, : t + 1], base[name][:, : t + 1], atol=1e-6)
+    # ... but do change the later ones (at initialisation the effect is small, but not zero).
+    assert any(np.max(np.abs(changed[n][:, t + 1:] - base[n][:, t + 1:])) > 0 for n in base)
+
+
+def test_action_read_before_the_action_token(tiny):
+    """a_t comes after s_t: changing a_t leaves the prediction at t unchanged, but not at t+1."""
+    cfg, _, variables, predict = tiny
+    batch = random_batch(cfg, 2, 8)
+    base = to_np(predict(variables, batch))
+    changed = to_np(predict(variables, perturb_step(batch, 3, ["actions"])))
+    np.testing.assert_allclose(changed["steer"][:, :4], base["steer"][:, :4], atol=1e-6)
+    assert np.max(np.abs(changed["steer"][:, 4] - base["steer"][:, 4])) > 0
+    # Inputs at step t itself (image, rtg) do change the prediction at t.
+    for key in ["images", "returns_to_go"]:
+        changed = to_np(predict(variables, perturb_step(batch, 3, [key])))
+        assert np.max(np.abs(changed["steer"][:, 3] - base["steer"][:, 3])) > 0, key
+
+
+def test_unpredicted_action_inputs_are_fixed(tiny):
+    """With fixed_action_inputs, the data's brake (not predicted) is replaced by its fixed value."""
+    cfg, _, variables, predict = tiny
+    batch = random_batch(cfg, 2, 6)
+    flipped = dict(batch, actions=batch["actions"].copy())
+    flipped["actions"][..., 3] = 1 - flipped["actions"][..., 3]
+    base, changed = to_np(predict(variables, batch)), to_np(predict(variables, flipped))
+    for name in base:
+        np.testing.assert_array_equal(base[name], changed[name])
+
+
+# -- padding ---------------------------------------------------------------------------------
+
+def padded_batch(cfg, seed=0):
+    """b=2, t=8: row 0 padded at the end (5 real steps), row 1 left-padded (6 real steps)."""
+    batch = random_batch(cfg, 2, 8, seed=seed)
+    batch["mask"] = np.array([[1] * 5 + [0] * 3, [0] * 2 + [1] * 6], bool)
+    return batch
+
+
+def scramble_padding(batch, seed=7):
+    rng = np.random.default_rng(seed)
+    pad = ~batch["mask"]
+    out = {}
+    for key, value in batch.items():
+        if key == "mask":
+            out[key] = value
+            continue
+        noise = (rng.integers(0, 256, value.shape, dtype=np.uint8) if value.dtype == np.uint8
+                 else rng.integers(0, 50, value.shape).astype(value.dtype) if key == "timesteps"
+                 else (rng.normal(0, 100, value.shape)).astype(value.dtype))
+        where = pad.reshape(pad.shape + (1,) * (value.ndim - 2))
+        out[key] = np.where(where, noise, value)
+    return out
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_padding_invariance_train_mode(frozen):
+    """Padded inputs change neither the real predictions nor the updated batch_stats."""
+    cfg = tiny_config(frozen_encoder=frozen)
+    model = models.DecisionTransformer(cfg)
+    variables = models.init_variables(cfg, jax.random.key(0))
+    train_apply = jax.jit(lambda v, b: model.apply(v, b, train=True, mutable=["batch_stats"],
+                                                   rngs={"dropout": jax.random.key(3)}))
+    batch = padded_batch(cfg)
+    out_a, stats_a = to_np(train_apply(variables, batch))
+    out_b, stats_b = to_np(train_apply(variables, scramble_padding(batch)))
+    mask = batch["mask"]
+    for name in out_a:
+        np.testing.assert_allclose(out_a[name][mask], out_b[name][mask], rtol=1e-5, atol=1e-6)
+    flat_a = jax.tree_util.tree_leaves_with_path(stats_a)
+    flat_b = jax.tree_util.tree_leaves(stats_b)
+    assert len(flat_a) == len(flat_b) >= 3 * 2
+    for (path, a), b in zip(flat_a, flat_b, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    # The statistics did move, and equal those of the real steps alone (row 1, unpadded).
+    init_stats = to_np(variables["batch_stats"])
+    assert not np.allclose(stats_a["batch_stats"]["velocity_feature"]["bn"]["mean"],
+                           init_stats["velocity_feature"]["bn"]["mean"])
+    real_only = {k: v[1:, 2:] for k, v in batch.items()}
+    real_only["mask"] = np.ones_like(real_only["mask"])
+    first = {k: v[:1, :5] for k, v in batch.items()}
+    real_only = {k: np.concatenate([first[k], real_only[k]], axis=1) for k in batch}  # [1, 11]
+    _, stats_c = to_np(train_apply(variables, real_only))
+    for a, c in zip(jax.tree_util.tree_leaves(stats_a), jax.tree_util.tree_leaves(stats_c),
+                    strict=True):
+        np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
+
+
+def test_padding_invariance_eval_mode(tiny):
+    cfg, _, variables, predict = tiny
+    batch = padded_batch(cfg)
+    a = to_np(predict(variables, batch))
+    b = to_np(predict(variables, scramble_padding(batch)))
+    for name in a:
+        np.testing.assert_allclose(a[name][batch["mask"]], b[name][batch["mask"]], atol=1e-6)
+        assert np.all(np.isfinite(b[name]))
+
+
+# -- incremental decoding --------------------------------------------------------------------
+
+def test_decode_step_equals_full_forward(tiny):
+    """Token-by-token decoding with the kv cache reproduces __call__ (eval) at every step."""
+    cfg, model, variables, predict = tiny
+    t = 7
+    batch = random_batch(cfg, 2, t)
+    full = to_np(predict(variables, batch))
+    states = model.apply(variables, batch, train=False, method=models.DecisionTransformer.
+                         embed_states)
+    decode = jax.jit(functools.partial(model.apply, method=models.DecisionTransformer.decode_step))
+    cache = models.init_cache(cfg, batch_size=2, max_steps=10)
+    zeros = np.zeros((2, 4), np.float32)
+    for step in range(t):
+        prev = batch["actions"][:, step - 1] if step else zeros
+        prev_t = batch["timesteps"][:, max(step - 1, 0)]
+        out, cache = decode(variables, states[:, step], batch["returns_to_go"][:, step],
+                            batch["timesteps"][:, step], prev, prev_t, cache, jnp.int32(step))
+        for name in full:
+            np.testing.assert_allclose(out[name], full[name][:, step], rtol=1e-5, atol=1e-5,
+                                       err_msg=f"{name} at step {step}")
+
+
+# -- learning --------------------------------------------------------------------------------
+
+def masked_action_loss(out, batch):
+    """MSE steer + MSE acceleration + BCE drift over the real steps."""
+    mask = batch["mask"].astype(jnp.float32)
+    a = batch["actions"]
+    per_step = ((out["steer"] - a[..., 0]) ** 2 + (out["acceleration"] - a[..., 1]) ** 2
+                + optax.sigmoid_binary_cross_entropy(out["drift_logit"], a[..., 2]))
+    return jnp.sum(per_step * mask) / jnp.sum(mask)
+
+
+def store_batch(store_dir, cfg, t):
+    """The episodes of a store as one end-padded batch [num_episodes, t]."""
+    episodes = list(episode_store.EpisodeStore(store_dir))
+    b = len(episodes)
+    batch = {k: np.zeros((b, t, *v.shape[2:]), v.dtype)
+             for k, v in random_batch(cfg, b, t).items()}
+    for i, ep in enumerate(episodes):
+        n = min(len(ep), t)
+        for key in ["images", "velocity", "rotation", "actions", "returns_to_go"]:
+            batch[key][i, :n] = ep.array(key)[:n]
+        batch["timesteps"][i, :n] = np.arange(n)
+        batch["mask"][i, :n] = True
+    return batch
+
+
+def test_overfits_tiny_dataset(tmp_path):
+    """A tiny DT memorises the actions of 4 short synthetic episodes (train mode, adam)."""
+    cfg = tiny_config(dropout=0.0)
+    store = write_synthetic_store(tmp_path / "store", num_episodes=4, min_steps=10,
+                                  max_steps=12, image_shape=cfg.image_shape)
+    batch = store_batch(store, cfg, t=12)
+    model = models.DecisionTransformer(cfg)
+    variables = models.init_variables(cfg, jax.random.key(0))
+    tx = optax.adam(3e-3)
+    params, stats = variables["params"], variables["batch_stats"]
+    opt_state = tx.init(params)
+
+    @jax.jit
+    def train_step(params, stats, opt_state, batch):
+        def loss_fn(params):
+            out, updates = model.apply({"params": params, "batch_stats": stats}, batch,
+                                       train=True, mutable=["batch_stats"])
+            return masked_action_loss(out, batch), updates["batch_stats"]
+        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), stats, opt_state, loss
+
+    losses = []
+    for _ in range(200):
+        params, stats, opt_state, loss = train_step(params, stats, opt_state, batch)
+        losses.append(float(loss))
+    assert losses[-1] < 0.05 < losses[0], (losses[0], losses[-1])
+    eval_out = model.apply({"params": params, "batch_stats": stats}, batch, train=False)
+    assert float(masked_action_loss(eval_out, batch)) < 0.3
