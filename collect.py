@@ -10,6 +10,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from jaxkart import collect as collect_lib
+from jaxkart.game import GameSetupError
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", "configs/collect_small.py", "Collection config file (get_config()).")
@@ -21,7 +22,10 @@ def main(argv):
         sys.exit(f"error: unexpected arguments {argv[1:]}; see --help")
     if _VALIDATE.value:
         sys.exit(collect_lib.print_validation(_VALIDATE.value))
-    collect_lib.collect(_CONFIG.value)
+    try:
+        collect_lib.collect(_CONFIG.value)
+    except (ValueError, GameSetupError) as e:
+        sys.exit(f"error: {e}")
 
 
 if __name__ == "__main__":

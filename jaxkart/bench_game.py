@@ -1,0 +1,130 @@
+"""Game measurements over whole laps: steps per lap of each controller, and frames per second.
+
+    python -m jaxkart.bench_game laps --seeds 0 1 2 3 4        # steps per lap, no rendering
+    python -m jaxkart.bench_game speed                          # fps rendered / collector / none
+
+Each measurement runs in its own process (one game per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def drive_lap(controller: str, seed: int, render: bool, track: str = "lighthouse",
+              difficulty: int = 0, max_steps: int = 1500) -> dict:
+    """One lap in this process; returns steps, finished, and per-step wall times."""
+    import numpy as np
+
+    from jaxkart.controllers import Coach
+    from jaxkart.env import SuperTuxKartEnv
+
+    kind = "ai" if controller == "ai" else "agent"
+    env = SuperTuxKartEnv(track=track, render=render, controller=kind, difficulty=difficulty,
+                          max_steps=max_steps)
+    coach = Coach(drift=(controller == "coach_drift"))
+    obs, info = env.reset(seed=seed)
+    coach.reset(seed)
+    times, done = [], False
+    while not done:
+        action = coach.act(obs, info)
+        start = time.perf_counter()
+        obs, _, terminated, truncated, info = env.step(action)
+        times.append(time.perf_counter() - start)
+        done = terminated or truncated
+    env.close()
+    times = np.asarray(times)
+    return {"controller": controller, "seed": seed, "steps": info["steps"],
+            "finished": info["finished"], "return": info["return"], "rescues": info["rescues"],
+            "seconds": float(times.sum()), "median_step_s": float(np.median(times)),
+            "max_step_s": float(times.max())}
+
+
+def _in_subprocess(**kwargs) -> dict:
+    code = ("import json, sys; from jaxkart.bench_game import drive_lap; "
+            "print('RESULT ' + json.dumps(drive_lap(**json.loads(sys.argv[1]))))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True,
+                          text=True, check=False)
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"lap failed: {proc.stderr[-2000:]}")
+    return json.loads(lines[-1][7:])
+
+
+def lap_table(seeds, controllers=("coach", "coach_drift", "ai"), difficulty: int = 0) -> dict:
+    """Median steps per lap of lighthouse for each controller over `seeds`, no rendering."""
+    table = {}
+    for controller in controllers:
+        runs = [_in_subprocess(controller=controller, seed=s, render=False,
+                               difficulty=difficulty) for s in seeds]
+        steps = [r["steps"] for r in runs]
+        table[controller] = {"median_steps": statistics.median(steps), "steps": steps,
+                             "finished": sum(r["finished"] for r in runs), "runs": len(runs)}
+    return table
+
+
+def speed(laps_seed: int = 0, workers: int = 2) -> dict:
+    """Whole-lap frames per second: one rendered env, the parallel collector, no rendering."""
+    one = _in_subprocess(controller="coach", seed=laps_seed, render=True)
+    none = _in_subprocess(controller="coach", seed=laps_seed, render=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "bench_collect.py"
+        config.write_text(
+            "from configs import collect_small\n"
+            "def get_config():\n"
+            "    c = collect_small.get_config()\n"
+            f"    c.store = {str(Path(tmp) / 'store')!r}\n"
+            f"    c.workers = {workers}\n"
+            f"    c.schedule = [dict(controller='coach', drift=False, noise_level=0.0, "
+            f"episodes={workers})]\n"
+            "    return c\n")
+        root = Path(__file__).resolve().parent.parent
+        start = time.perf_counter()
+        proc = subprocess.run([sys.executable, "collect.py", "--config", str(config)], cwd=root,
+                              capture_output=True, text=True, check=False,
+                              env={**__import__("os").environ, "PYTHONPATH": str(root)})
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            raise RuntimeError(f"collector failed: {proc.stderr[-2000:]}")
+        from jaxkart.episode_store import validate_store
+
+        frames = validate_store(Path(tmp) / "store")["steps"]
+    return {
+        "rendered_one_env_fps": one["steps"] / one["seconds"],
+        "rendered_one_env_median_step_s": one["median_step_s"],
+        "rendered_one_env_max_step_s": one["max_step_s"],
+        "rendered_lap_steps": one["steps"],
+        "collector_workers": workers,
+        "collector_fps_total": frames / wall,
+        "collector_frames": frames,
+        "collector_wall_s": wall,
+        "no_render_steps_per_s": none["steps"] / none["seconds"],
+        "no_render_lap_steps": none["steps"],
+    }
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    laps = sub.add_parser("laps")
+    laps.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    laps.add_argument("--difficulty", type=int, default=0)
+    sp = sub.add_parser("speed")
+    sp.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    if args.what == "laps":
+        result = lap_table(args.seeds, difficulty=args.difficulty)
+    else:
+        result = speed(workers=args.workers)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
