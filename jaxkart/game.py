@@ -137,8 +137,11 @@ def init_game(render: bool, width: int, height: int) -> None:
         if render:
             GAME.display = XvfbDisplay(width, height)
             os.environ["DISPLAY"] = GAME.display.start()
-            # Mesa's softpipe: llvmpipe's JIT stalls for seconds to minutes on new scenery.
-            os.environ.setdefault("GALLIUM_DRIVER", "softpipe")
+            # Mesa's llvmpipe stalls for seconds to minutes on new scenery while the game's
+            # anisotropic texture filtering is on (perf: a tight loop in its JIT-compiled
+            # fragment code, not shader compilation). Without the extension the game cannot
+            # turn it on: no stalls, ~6 ms of CPU per frame, ten times softpipe's speed.
+            os.environ.setdefault("MESA_EXTENSION_OVERRIDE", "-GL_EXT_texture_filter_anisotropic")
             os.environ.setdefault("XDG_RUNTIME_DIR", _runtime_dir())
             config = pystk2.GraphicsConfig.ld()
             config.screen_width, config.screen_height = width, height
