@@ -51,7 +51,8 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.activation = "relu"  # MLP nonlinearity, "relu" (reference HF config) or "gelu"
     c.dropout = 0.1  # dropout on token embeddings, attention weights and residual branches
     c.max_timestep = 2000  # timestep embedding table size; larger timesteps are clipped
-    c.context_length = 1500  # steps per training sequence (whole episode, or a K window)
+    c.context_length = 2000  # steps per sequence: a K window, or >= the longest episode
+    # (whole-episode context; the policy then decodes exactly with a kv cache)
     c.rtg_scale = 1.0  # returns-to-go are divided by this before embedding
     c.predict = ("steer", "acceleration", "drift")  # predicted actions; the others are fixed
     c.fixed_actions = {"steer": 0.0, "acceleration": 1.0, "drift": 0.0, "brake": 0.0}  # unpredicted
@@ -175,7 +176,7 @@ class AutoEncoder(nn.Module):
         self.encoder = Encoder(self.config)
         self.decoder = Decoder(self.config)
 
-    def __call__(self, images, *, train: bool):
+    def __call__(self, images, train: bool):
         return self.decoder(self.encoder(images, train=train), train=train)
 
     def encode(self, images, *, train: bool = False):
@@ -232,11 +233,18 @@ class Attention(nn.Module):
         qkv = self.qkv(x)  # [B, L, 3, heads, head_dim]
         return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
 
-    def attend(self, q, k, v, allowed, *, train: bool):
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
+    def attend(self, q, k, v, allowed, *, train: bool, cached: bool = False):
+        """q [B, Lq, heads, hd]; k, v [B, Lk, heads, hd] -> [B, Lq, D].
+
+        With `cached`, k and v are in the cache's layouts: k [B, heads, hd, Lk] and
+        v [B, heads, Lk, hd], the operand layouts of plain matmuls, so that XLA CPU does not
+        transpose the whole cache every step.
+        """
+        k_spec, v_spec = ("bhdk", "bhkd") if cached else ("bkhd", "bkhd")
+        logits = jnp.einsum(f"bqhd,{k_spec}->bhqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
         logits = jnp.where(allowed, logits, _MASKED_LOGIT)
         weights = self.attn_dropout(jax.nn.softmax(logits, axis=-1), deterministic=not train)
-        return self.out(jnp.einsum("bhqk,bkhd->bqhd", weights, v))
+        return self.out(jnp.einsum(f"bhqk,{v_spec}->bqhd", weights, v))
 
 
 class TransformerBlock(nn.Module):
@@ -264,28 +272,36 @@ class TransformerBlock(nn.Module):
         x = x + self.resid_dropout(y, deterministic=not train)
         return self._mlp(x, train)
 
-    def decode(self, x, cache_k, cache_v, start, allowed):
+    def decode(self, x, cache, start, allowed):
         """Eval-mode block over new tokens x [B, n, D] written at cache slots start..start+n-1.
 
-        cache_k, cache_v: [B, S, heads, head_dim]; allowed: [B, 1, n, S]. Returns (x, k, v).
+        cache: this block's {"key": [B, heads, head_dim, S], "value": [B, heads, S, head_dim]}
+        (updated in place when the caller donates it); allowed: [B, 1, n, S]. Returns (x, cache).
         """
         q, k, v = self.attention.project(self.ln_attn(x))
-        cache_k = jax.lax.dynamic_update_slice_in_dim(cache_k, k.astype(cache_k.dtype), start, 1)
-        cache_v = jax.lax.dynamic_update_slice_in_dim(cache_v, v.astype(cache_v.dtype), start, 1)
-        x = x + self.attention.attend(q, cache_k, cache_v, allowed, train=False)
-        return self._mlp(x, False), cache_k, cache_v
+        key = jnp.transpose(k, (0, 2, 3, 1)).astype(cache["key"].dtype)  # [B, heads, hd, n]
+        value = jnp.transpose(v, (0, 2, 1, 3)).astype(cache["value"].dtype)  # [B, heads, n, hd]
+        cache = {"key": jax.lax.dynamic_update_slice(cache["key"], key, (0, 0, 0, start)),
+                 "value": jax.lax.dynamic_update_slice(cache["value"], value, (0, 0, start, 0))}
+        y = self.attention.attend(q, cache["key"], cache["value"], allowed, train=False,
+                                  cached=True)
+        return self._mlp(x + y, False), cache
 
 
-def init_cache(config, batch_size: int, max_steps: int, dtype=jnp.float32) -> dict:
+def init_cache(config, batch_size: int, max_steps: int, dtype=jnp.float32) -> list[dict]:
     """An empty key/value cache for `decode_step` over up to `max_steps` steps.
 
-    Returns {"key": [n_layers, B, S, heads, head_dim], "value": same} with S = 3 * max_steps + 1:
+    One {"key": [B, heads, head_dim, S], "value": [B, heads, S, head_dim]} per block, with
+    S = 3 * max_steps + 1:
     step t's tokens (a_{t-1}, R_t, s_t) occupy slots 3t, 3t+1, 3t+2 (slot 0 holds a dummy a_{-1}
-    that is never attended to).
+    that is never attended to). Separate per-layer arrays in this layout let XLA CPU update them
+    in place and attend without transposing (one stacked [L, B, S, heads, hd] array was ~10x
+    slower per step).
     """
     head_dim = config.embed_dim // config.n_heads
-    shape = (config.n_layers, batch_size, 3 * max_steps + 1, config.n_heads, head_dim)
-    return {"key": jnp.zeros(shape, dtype), "value": jnp.zeros(shape, dtype)}
+    b, h, s = batch_size, config.n_heads, 3 * max_steps + 1
+    return [{"key": jnp.zeros((b, h, head_dim, s), dtype),
+             "value": jnp.zeros((b, h, s, head_dim), dtype)} for _ in range(config.n_layers)]
 
 
 class DecisionTransformer(nn.Module):
@@ -428,17 +444,16 @@ class DecisionTransformer(nn.Module):
         ], axis=1)  # [B, 3, D]
         x = self.embed_ln(tokens)
         start = 3 * step
-        slots = jnp.arange(cache["key"].shape[2])
+        slots = jnp.arange(cache[0]["value"].shape[2])
         query_slots = start + jnp.arange(3)
         # Key slot j is visible from query slot q if 1 <= j <= q (slot 0: the dummy a_{-1}).
         allowed = (slots[None, :] <= query_slots[:, None]) & (slots[None, :] >= 1)
         allowed = jnp.broadcast_to(allowed[None, None], (b, 1, 3, slots.shape[0]))
-        keys, values = [], []
-        for i, block in enumerate(self.blocks):
-            x, k, v = block.decode(x, cache["key"][i], cache["value"][i], start, allowed)
-            keys.append(k)
-            values.append(v)
-        return self._outputs(x[:, 2]), {"key": jnp.stack(keys), "value": jnp.stack(values)}
+        new_cache = []
+        for block, layer_cache in zip(self.blocks, cache, strict=True):
+            x, layer_cache = block.decode(x, layer_cache, start, allowed)
+            new_cache.append(layer_cache)
+        return self._outputs(x[:, 2]), new_cache
 
 
 def _compile_and_run_init(init_fn, *args):

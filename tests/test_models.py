@@ -53,26 +53,50 @@ def random_batch(cfg, b, t, seed=0):
     return batch
 
 
-def trained_like_variables(cfg, seed=0):
-    """Initial variables with BatchNorm running stats moved off (0, 1) by a few train steps."""
-    model = models.DecisionTransformer(cfg)
-    variables = models.init_variables(cfg, jax.random.key(seed))
-    batch = random_batch(cfg, 2, 6, seed=seed + 100)
-    train_apply = jax.jit(lambda v, b, rng: model.apply(v, b, train=True, mutable=["batch_stats"],
-                                                        rngs={"dropout": rng}))
-    for i in range(2):
-        _, updates = train_apply(variables, batch, jax.random.key(i))
-        variables = {**variables, **updates}
-    return variables
+class Tiny:
+    """A tiny config with its model, variables and jitted functions, compiled once per module.
+
+    Variables are initial, except that the BatchNorm running statistics were moved off (0, 1) by
+    two train-mode passes, so that eval mode does not hide what the statistics do.
+    """
+
+    def __init__(self, **overrides):
+        self.cfg = tiny_config(**overrides)
+        self.model = models.DecisionTransformer(self.cfg)
+        self.predict = jax.jit(functools.partial(self.model.apply, train=False))
+        self.train_apply = jax.jit(lambda v, b, rng: self.model.apply(
+            v, b, train=True, mutable=["batch_stats"], rngs={"dropout": rng}))
+        self.init_variables = models.init_variables(self.cfg, jax.random.key(0))
+        variables = self.init_variables
+        for i in range(2):
+            _, updates = self.train_apply(variables, random_batch(self.cfg, 2, 8, seed=100 + i),
+                                          jax.random.key(i))
+            variables = {**variables, **updates}
+        self.variables = variables
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    cfg = tiny_config()
-    model = models.DecisionTransformer(cfg)
-    variables = trained_like_variables(cfg)
-    predict = jax.jit(functools.partial(model.apply, train=False))
-    return cfg, model, variables, predict
+def tiny_set():
+    """get(name) -> Tiny: "rgb" = tiny_config(), "frozen" = frozen encoder, grayscale."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = Tiny() if name == "rgb" else Tiny(frozen_encoder=True, grayscale=True)
+        return cache[name]
+    return get
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_set):
+    t = tiny_set("rgb")
+    return t.cfg, t.model, t.variables, t.predict
+
+
+@pytest.fixture(scope="module")
+def gray_autoencoder():
+    cfg = tiny_config(grayscale=True)
+    return cfg, models.AutoEncoder(cfg), models.init_autoencoder_variables(cfg, jax.random.key(1))
 
 
 def to_np(tree):
@@ -118,42 +142,39 @@ def test_paper_sized_dt_shapes(frozen):
 
 def test_tiny_outputs_ranges(tiny):
     cfg, _, variables, predict = tiny
-    out = to_np(predict(variables, random_batch(cfg, 3, 5)))
-    assert all(o.shape == (3, 5) and np.all(np.isfinite(o)) for o in out.values())
+    out = to_np(predict(variables, random_batch(cfg, 2, 8)))
+    assert all(o.shape == (2, 8) and np.all(np.isfinite(o)) for o in out.values())
     assert np.all(np.abs(out["steer"]) <= 1)
     assert np.all((out["acceleration"] >= 0) & (out["acceleration"] <= 1))
 
 
-def test_autoencoder_runs_and_encode_images_matches():
-    cfg = tiny_config(grayscale=True)
-    ae = models.AutoEncoder(cfg)
+def test_autoencoder_runs_and_encode_images_matches(gray_autoencoder):
+    cfg, ae, ae_vars = gray_autoencoder
     images = np.random.default_rng(0).integers(0, 256, (4, *cfg.image_shape), dtype=np.uint8)
-    ae_vars = models.init_autoencoder_variables(cfg, jax.random.key(0))
     rec, updates = jax.jit(lambda v, x: ae.apply(v, x, train=True, mutable=["batch_stats"]))(
         ae_vars, images)
     assert rec.shape == (4, 32, 32, 1) and np.all((rec >= 0) & (rec <= 1))
     assert models.to_model_input(images, True).shape == rec.shape
+    assert set(updates["batch_stats"]) == {"encoder", "decoder"}
     encode = jax.jit(functools.partial(models.encode_images, config=cfg))
     emb = encode(ae_vars, images.reshape(2, 2, *cfg.image_shape))
+    assert emb.shape == (2, 2, cfg.image_embed_dim)
     direct = jax.jit(functools.partial(ae.apply, method=models.AutoEncoder.encode))(ae_vars, images)
     np.testing.assert_allclose(np.asarray(emb).reshape(4, -1), direct, rtol=1e-5, atol=1e-6)
 
 
-def test_frozen_encoder_with_images_equals_embeddings():
+def test_frozen_encoder_with_images_equals_embeddings(tiny_set, gray_autoencoder):
     """Frozen DT: feeding images (policy path) = feeding encode_images(...) (training path)."""
-    cfg = tiny_config(frozen_encoder=True)
-    ae = models.AutoEncoder(cfg)
-    batch = random_batch(tiny_config(), 2, 4)
-    ae_vars = models.init_autoencoder_variables(cfg, jax.random.key(1))
-    dt_vars = models.init_variables(cfg, jax.random.key(2))
-    assert "encoder" not in dt_vars["params"]
-    merged = {k: {**dt_vars[k], "encoder": ae_vars[k]["encoder"]} for k in dt_vars}
-    predict = jax.jit(functools.partial(models.DecisionTransformer(cfg).apply, train=False))
-    from_images = predict(merged, batch)
+    frozen = tiny_set("frozen")
+    cfg, _, ae_vars = gray_autoencoder
+    assert "encoder" not in frozen.variables["params"]
+    batch = random_batch(tiny_config(), 2, 8)
+    merged = {k: {**frozen.variables[k], "encoder": ae_vars[k]["encoder"]} for k in ae_vars}
+    from_images = frozen.predict(merged, batch)
     encode = jax.jit(functools.partial(models.encode_images, config=cfg))
     emb_batch = dict(batch, image_embeddings=encode(ae_vars, batch["images"]))
     del emb_batch["images"]
-    from_emb = predict(dt_vars, emb_batch)
+    from_emb = frozen.predict(frozen.variables, emb_batch)
     for k in from_emb:
         np.testing.assert_allclose(from_images[k], from_emb[k], rtol=1e-5, atol=1e-6)
 
@@ -203,7 +224,7 @@ def test_action_read_before_the_action_token(tiny):
 def test_unpredicted_action_inputs_are_fixed(tiny):
     """With fixed_action_inputs, the data's brake (not predicted) is replaced by its fixed value."""
     cfg, _, variables, predict = tiny
-    batch = random_batch(cfg, 2, 6)
+    batch = random_batch(cfg, 2, 8)
     flipped = dict(batch, actions=batch["actions"].copy())
     flipped["actions"][..., 3] = 1 - flipped["actions"][..., 3]
     base, changed = to_np(predict(variables, batch)), to_np(predict(variables, flipped))
@@ -236,17 +257,14 @@ def scramble_padding(batch, seed=7):
     return out
 
 
-@pytest.mark.parametrize("frozen", [False, True])
-def test_padding_invariance_train_mode(frozen):
+@pytest.mark.parametrize("name", ["rgb", "frozen"])
+def test_padding_invariance_train_mode(tiny_set, name):
     """Padded inputs change neither the real predictions nor the updated batch_stats."""
-    cfg = tiny_config(frozen_encoder=frozen)
-    model = models.DecisionTransformer(cfg)
-    variables = models.init_variables(cfg, jax.random.key(0))
-    train_apply = jax.jit(lambda v, b: model.apply(v, b, train=True, mutable=["batch_stats"],
-                                                   rngs={"dropout": jax.random.key(3)}))
-    batch = padded_batch(cfg)
-    out_a, stats_a = to_np(train_apply(variables, batch))
-    out_b, stats_b = to_np(train_apply(variables, scramble_padding(batch)))
+    tiny = tiny_set(name)
+    variables = tiny.init_variables
+    batch = padded_batch(tiny.cfg)
+    out_a, stats_a = to_np(tiny.train_apply(variables, batch, jax.random.key(3)))
+    out_b, stats_b = to_np(tiny.train_apply(variables, scramble_padding(batch), jax.random.key(3)))
     mask = batch["mask"]
     for name in out_a:
         np.testing.assert_allclose(out_a[name][mask], out_b[name][mask], rtol=1e-5, atol=1e-6)
@@ -255,18 +273,15 @@ def test_padding_invariance_train_mode(frozen):
     assert len(flat_a) == len(flat_b) >= 3 * 2
     for (path, a), b in zip(flat_a, flat_b, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))
-    # The statistics did move, and equal those of the real steps alone (row 1, unpadded).
-    init_stats = to_np(variables["batch_stats"])
-    assert not np.allclose(stats_a["batch_stats"]["velocity_feature"]["bn"]["mean"],
-                           init_stats["velocity_feature"]["bn"]["mean"])
-    real_only = {k: v[1:, 2:] for k, v in batch.items()}
-    real_only["mask"] = np.ones_like(real_only["mask"])
-    first = {k: v[:1, :5] for k, v in batch.items()}
-    real_only = {k: np.concatenate([first[k], real_only[k]], axis=1) for k in batch}  # [1, 11]
-    _, stats_c = to_np(train_apply(variables, real_only))
-    for a, c in zip(jax.tree_util.tree_leaves(stats_a), jax.tree_util.tree_leaves(stats_c),
-                    strict=True):
-        np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5)
+    # The statistics moved to exactly those of the real steps (checked for velocity's BatchNorm).
+    params = variables["params"]["velocity_feature"]["dense"]
+    features = np.maximum(batch["velocity"][mask] @ params["kernel"] + params["bias"], 0)
+    old = variables["batch_stats"]["velocity_feature"]["bn"]
+    new = stats_a["batch_stats"]["velocity_feature"]["bn"]
+    np.testing.assert_allclose(new["mean"], 0.9 * old["mean"] + 0.1 * features.mean(0),
+                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(new["var"], 0.9 * old["var"] + 0.1 * features.var(0),
+                               rtol=1e-3, atol=1e-4)
 
 
 def test_padding_invariance_eval_mode(tiny):
@@ -287,8 +302,9 @@ def test_decode_step_equals_full_forward(tiny):
     t = 7
     batch = random_batch(cfg, 2, t)
     full = to_np(predict(variables, batch))
-    states = model.apply(variables, batch, train=False, method=models.DecisionTransformer.
-                         embed_states)
+    embed = jax.jit(functools.partial(model.apply, train=False,
+                                      method=models.DecisionTransformer.embed_states))
+    states = embed(variables, batch)
     decode = jax.jit(functools.partial(model.apply, method=models.DecisionTransformer.decode_step))
     cache = models.init_cache(cfg, batch_size=2, max_steps=10)
     zeros = np.zeros((2, 4), np.float32)
@@ -355,5 +371,6 @@ def test_overfits_tiny_dataset(tmp_path):
         params, stats, opt_state, loss = train_step(params, stats, opt_state, batch)
         losses.append(float(loss))
     assert losses[-1] < 0.05 < losses[0], (losses[0], losses[-1])
-    eval_out = model.apply({"params": params, "batch_stats": stats}, batch, train=False)
+    eval_out = jax.jit(functools.partial(model.apply, train=False))(
+        {"params": params, "batch_stats": stats}, batch)
     assert float(masked_action_loss(eval_out, batch)) < 0.3

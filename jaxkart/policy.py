@@ -1,0 +1,281 @@
+"""The driving policy: a trained Decision Transformer acting one game step at a time.
+
+`make_policy_fn(config, variables, target_return=...)` returns a host-side `Policy`; each
+`act(obs)` calls ONE jit-compiled pure function with fixed shapes (compiled once per policy)::
+
+    policy.reset()                      # new episode, rtg_0 = target_return
+    while not done:
+        action = policy.act(obs)        # {"steer": float, "acceleration": float, "drift": 0/1, "brake": 0/1}
+        obs, reward, done, ... = env.step(action)
+        policy.observe(reward)          # rtg_{t+1} = rtg_t - r_t
+
+Per-step cost does not grow with the step number; the new frame is encoded once:
+- whole-episode context (config.model.context_length >= max_steps): a key/value cache of the
+  whole episode (`models.init_cache`, `DecisionTransformer.decode_step`). Nothing is evicted,
+  so it is exact: the action equals the training forward pass (eval mode) on the whole history.
+- K-window context (context_length = K < max_steps): buffers of the last K steps' state
+  embeddings, returns-to-go, actions and timesteps; each step reruns the transformer over them
+  (left-padded with a mask at the start, as training's windows are), never the image encoder.
+
+`NaivePolicy` is the reference's approach, for benchmarking only: every step reruns the whole
+history (every image) through the training forward pass.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxkart import models
+
+_ACTION_INDEX = {name: i for i, name in enumerate(models.ACTION_NAMES)}
+
+
+def _model_config(config):
+    """The model's ConfigDict from a full experiment config (config.model) or a model config."""
+    return config.model if "model" in config else config
+
+
+def outputs_to_action(outputs: dict, model_config) -> jax.Array:
+    """Model outputs (each [...]) -> the executed action [..., 4] (steer, accel, drift, brake).
+
+    Predicted steer/acceleration are used as they are; predicted drift/brake are logit > 0;
+    actions not in `model_config.predict` take their `fixed_actions` value.
+    """
+    predict, fixed = model_config.predict, model_config.fixed_actions
+    values = {
+        "steer": outputs["steer"],
+        "acceleration": outputs["acceleration"],
+        "drift": (outputs["drift_logit"] > 0).astype(jnp.float32),
+        "brake": (outputs["brake_logit"] > 0).astype(jnp.float32),
+    }
+    shape = outputs["steer"].shape
+    return jnp.stack([values[name] if name in predict
+                      else jnp.full(shape, fixed[name], jnp.float32)
+                      for name in models.ACTION_NAMES], axis=-1)
+
+
+def _action_dict(packed: np.ndarray) -> dict:
+    """The first 4 entries of a packed step result -> the env's action dict."""
+    return {"steer": float(packed[0]), "acceleration": float(packed[1]),
+            "drift": int(packed[2] > 0.5), "brake": int(packed[3] > 0.5)}
+
+
+def _pack(action, outputs):
+    """[8]: the executed action (4) then the raw outputs (steer, accel, drift/brake logits)."""
+    raw = jnp.stack([outputs["steer"], outputs["acceleration"], outputs["drift_logit"],
+                     outputs["brake_logit"]], axis=-1)
+    return jnp.concatenate([action, raw], axis=-1)[0]
+
+
+def _frame_batch(model_config, image, velocity, rotation):
+    """One observation -> a [1, 1] batch for `embed_states`."""
+    return {"images": image[None, None], "velocity": velocity[None, None].astype(jnp.float32),
+            "rotation": rotation[None, None].astype(jnp.float32),
+            "mask": jnp.ones((1, 1), bool)}
+
+
+def init_policy_state(model_config, *, max_steps: int, window: int | None) -> dict:
+    """The device-side context of an empty episode (fixed shapes).
+
+    Always: prev_action [1, 4] (a_{t-1}, executed). Whole-episode (window None): cache from
+    `models.init_cache` (S = 3 * max_steps + 1 slots). K-window: states [1, K, D],
+    returns_to_go [1, K], actions [1, K, 4], timesteps [1, K] int32, mask [1, K] (newest last).
+    """
+    state = {"prev_action": jnp.zeros((1, len(models.ACTION_NAMES)), jnp.float32)}
+    if window is None:
+        state["cache"] = models.init_cache(model_config, 1, max_steps)
+    else:
+        k = window
+        state.update(
+            states=jnp.zeros((1, k, model_config.embed_dim), jnp.float32),
+            returns_to_go=jnp.zeros((1, k), jnp.float32),
+            actions=jnp.zeros((1, k, len(models.ACTION_NAMES)), jnp.float32),
+            timesteps=jnp.zeros((1, k), jnp.int32),
+            mask=jnp.zeros((1, k), bool))
+    return state
+
+
+def policy_step(model_config, variables, state, image, velocity, rotation, returns_to_go, step,
+                *, window: int | None):
+    """One pure policy step: (state, o_t, rtg_t, t) -> (packed [8], next state).
+
+    image uint8 [H, W, 3]; velocity [3]; rotation [4]; returns_to_go float32 scalar (unscaled);
+    step int32 scalar t (also the timestep). packed = executed action (4) + raw outputs (4).
+    """
+    model = models.DecisionTransformer(model_config)
+    dt = models.DecisionTransformer
+    frame = _frame_batch(model_config, image, velocity, rotation)
+    s_t = model.apply(variables, frame, train=False, method=dt.embed_states)[:, 0]  # [1, D]
+    rtg = jnp.reshape(returns_to_go, (1,)).astype(jnp.float32)
+    t = jnp.reshape(step, (1,)).astype(jnp.int32)
+    state = dict(state)
+    if window is None:
+        outputs, state["cache"] = model.apply(
+            variables, s_t, rtg, t, state["prev_action"], jnp.maximum(t - 1, 0), state["cache"],
+            step, method=dt.decode_step)
+    else:
+        def push(buffer, new):  # drop the oldest step, append the newest: [1, K, ...]
+            return jnp.concatenate([buffer[:, 1:], new[:, None].astype(buffer.dtype)], axis=1)
+        # a_{t-1} belongs to the step that is now second newest; a_t is unknown (and unused:
+        # the prediction at t is read from s_t's token, before a_t's).
+        actions = state["actions"].at[:, -1].set(state["prev_action"])
+        state.update(
+            states=push(state["states"], s_t),
+            returns_to_go=push(state["returns_to_go"], rtg),
+            actions=push(actions, jnp.zeros_like(state["prev_action"])),
+            timesteps=push(state["timesteps"], t),
+            mask=push(state["mask"], jnp.ones((1,), bool)))
+        all_outputs = model.apply(variables, state["states"], state, train=False,
+                                  method=dt.predict_from_states)
+        outputs = {name: value[:, -1] for name, value in all_outputs.items()}
+    action = outputs_to_action(outputs, model_config)
+    state["prev_action"] = action
+    return _pack(action, outputs), state
+
+
+class Policy:
+    """Host-side driver of the jitted `policy_step`; see the module docstring.
+
+    Attributes: `mode` ("kv_cache" or "window"), `num_traces` (how often the step function was
+    traced: 1 after the first act), `last_outputs` (the raw model outputs of the last act).
+    """
+
+    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
+        self.model_config = _model_config(config)
+        self.variables = variables
+        self.target_return = float(target_return)
+        self.max_steps = int(max_steps or self.model_config.max_timestep)
+        k = int(self.model_config.context_length)
+        self.window = None if k >= self.max_steps else k
+        self.mode = "kv_cache" if self.window is None else "window"
+        if self.window is not None and self.window > 256:
+            warnings.warn(f"context_length {k} < max_steps {self.max_steps}: a {k}-step window is "
+                          "recomputed every step; pass max_steps <= context_length for the exact "
+                          "kv cache", stacklevel=3)
+        self.num_traces = 0
+
+        def step_fn(variables, state, image, velocity, rotation, returns_to_go, step):
+            self.num_traces += 1  # runs only while tracing
+            return policy_step(self.model_config, variables, state, image, velocity, rotation,
+                               returns_to_go, step, window=self.window)
+
+        # The context is donated: the cache is updated in place, not copied every step.
+        self._step = jax.jit(step_fn, donate_argnums=(1,))
+        self.reset()
+
+    def reset(self, target_return: float | None = None) -> None:
+        """Starts a new episode; `target_return` (default: the policy's) is rtg_0."""
+        if target_return is not None:
+            self.target_return = float(target_return)
+        self.returns_to_go = self.target_return
+        self.t = 0
+        self.last_outputs = None
+        self._state = init_policy_state(self.model_config, max_steps=self.max_steps,
+                                        window=self.window)
+
+    def act(self, obs: dict) -> dict:
+        """obs: image uint8 [96, 128, 3], velocity [3], rotation [4] -> the action dict."""
+        if self.t >= self.max_steps:
+            raise RuntimeError(f"episode longer than the policy's max_steps={self.max_steps}")
+        packed, self._state = self._step(
+            self.variables, self._state, np.asarray(obs["image"], np.uint8),
+            np.asarray(obs["velocity"], np.float32), np.asarray(obs["rotation"], np.float32),
+            np.float32(self.returns_to_go), np.int32(self.t))
+        packed = np.asarray(packed)
+        self.last_outputs = dict(zip(("steer", "acceleration", "drift_logit", "brake_logit"),
+                                     packed[4:].tolist(), strict=True))
+        self.t += 1
+        return _action_dict(packed)
+
+    def observe(self, reward: float) -> None:
+        """Lowers the target by the reward of the last action: rtg_{t+1} = rtg_t - r_t."""
+        self.returns_to_go -= float(reward)
+
+
+def make_policy_fn(config, variables, *, target_return: float,
+                   max_steps: int | None = None) -> Policy:
+    """A `Policy` for `variables` {"params", "batch_stats"} of `config` (full or model config).
+
+    max_steps: the longest episode (default config.model.max_timestep); it sizes the kv cache and
+    decides the mode: whole-episode cache if context_length >= max_steps, else a K window.
+    With a frozen encoder, variables must hold the encoder too (params/batch_stats "encoder").
+    """
+    return Policy(config, variables, target_return=target_return, max_steps=max_steps)
+
+
+def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,
+                                   max_steps: int | None = None, which: str = "best") -> Policy:
+    """`make_policy_fn` on `jaxkart.checkpoints.load_for_inference(checkpoint_dir, which)`.
+
+    checkpoint_dir: a training run's workdir; which: "best" (validation loss) or "latest".
+    """
+    from jaxkart import checkpoints  # lazily: the training side owns the checkpoint format
+
+    config, variables = checkpoints.load_for_inference(checkpoint_dir, which)
+    return make_policy_fn(config, variables, target_return=target_return, max_steps=max_steps)
+
+
+def _bucket(n: int, minimum: int = 16) -> int:
+    return max(minimum, 1 << (n - 1).bit_length())
+
+
+class NaivePolicy:
+    """The reference's inference, for benchmarking: each step reruns the history.
+
+    Every `act` runs the training forward pass (eval mode) over the whole history so far (or
+    the last K steps for a K-window config), re-encoding every image. Histories are padded at
+    the end to the next power of two so that only ~log2(max_steps) shapes are compiled; the cost
+    still grows with the step number, as in the reference. Same interface as `Policy`.
+    """
+
+    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
+        self.model_config = _model_config(config)
+        self.variables = variables
+        self.target_return = float(target_return)
+        self.max_steps = int(max_steps or self.model_config.max_timestep)
+        k = int(self.model_config.context_length)
+        self.window = None if k >= self.max_steps else k
+        model = models.DecisionTransformer(self.model_config)
+        self._forward = jax.jit(functools.partial(model.apply, train=False))
+        self.reset()
+
+    def reset(self, target_return: float | None = None) -> None:
+        if target_return is not None:
+            self.target_return = float(target_return)
+        self.returns_to_go = self.target_return
+        self.history = {k: [] for k in ("images", "velocity", "rotation", "actions",
+                                        "returns_to_go")}
+        self.t = 0
+
+    def act(self, obs: dict) -> dict:
+        h = self.history
+        h["images"].append(np.asarray(obs["image"], np.uint8))
+        h["velocity"].append(np.asarray(obs["velocity"], np.float32))
+        h["rotation"].append(np.asarray(obs["rotation"], np.float32))
+        h["returns_to_go"].append(np.float32(self.returns_to_go))
+        h["actions"].append(np.zeros(len(models.ACTION_NAMES), np.float32))  # a_t: unused
+        start = 0 if self.window is None else max(0, self.t + 1 - self.window)
+        n = self.t + 1 - start
+        size = _bucket(n) if self.window is None else self.window
+        batch = {key: _pad_end(np.stack(values[start:]), size)[None]
+                 for key, values in h.items()}
+        batch["timesteps"] = _pad_end(np.arange(start, self.t + 1, dtype=np.int32), size)[None]
+        batch["mask"] = (np.arange(size) < n)[None]
+        outputs = self._forward(self.variables, batch)
+        outputs = {name: value[:, n - 1] for name, value in outputs.items()}
+        action = np.asarray(outputs_to_action(outputs, self.model_config))[0]
+        h["actions"][-1] = action
+        self.t += 1
+        return _action_dict(action)
+
+    def observe(self, reward: float) -> None:
+        self.returns_to_go -= float(reward)
+
+
+def _pad_end(x: np.ndarray, size: int) -> np.ndarray:
+    return np.concatenate([x, np.zeros((size - len(x), *x.shape[1:]), x.dtype)])
