@@ -191,8 +191,12 @@ def collect(config) -> dict:
     pending = list(todo)
     failed = []
     while pending:
+        # One episode per process: the game AI's race depends on earlier races in the same
+        # process (seed 1235: 660 steps as a process's first race, 619 as its second), so a
+        # fresh game per episode keeps every episode reproducible from its seed alone.
         with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
-                                 initargs=(progress, _race_settings(config))) as pool:
+                                 initargs=(progress, _race_settings(config)),
+                                 max_tasks_per_child=1) as pool:
             futures = {}
             for spec in pending:
                 attempts[spec.index] += 1

@@ -1,0 +1,944 @@
+"""Evaluation of controllers on the paper's protocol: tables, plots, videos; resumable.
+
+    python evaluate.py --controllers coach,coach_drift,ai,full=dt:runs/full@best --out eval/
+
+Protocol (the paper's, Table 7): `runs` runs per controller on one track, run r uses seed
+base_seed + r (1234 + r) for every controller, a time limit of `max_steps` (850), the DT starts
+from `target_return` (500), lowered by each reward received. Steps are env steps to the finish
+(a run that does not finish counts max_steps; the finish rate says how many did).
+
+Start perturbation: with one kart the game is deterministic, so a deterministic controller
+would drive the same lap for every seed. When the kart can first move (the end of the ~50-step
+countdown), run r's seed draws 1-`perturb_max_steps` steps of uniform random steering with
+full acceleration, the same for every controller, before the controller takes over; they count
+in the run's steps. The game AI cannot be perturbed: pystk2 0.4.0 takes no action for an
+AI-controlled kart ("Expected 0 actions, got 1"), but its race already differs with the seed.
+The unperturbed lap (seed base_seed, no perturbation) of each controller is reported apart.
+
+Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
+"coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), and any number of
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest]" (rendered; the others run without
+graphics). Each episode runs in a worker process (one game per process); every game AI
+episode runs as the first race of a new process, because the AI's race depends on the races its
+process ran before (the coach's and the DT's do not), so its runs are reproducible.
+
+The output directory holds::
+
+    evaluation.json           the protocol and the controllers' specs (a rerun must match)
+    runs/<controller>/run_0000.json, ..., unperturbed.json   one finished run each (atomic)
+    runs.csv, summary.json, results.md, median_steps.png, median_return.png
+    videos/<controller>.mp4   with --video: run 0 of each controller
+
+Rerunning the same command runs only the missing runs (finished ones are kept as they are) and
+rebuilds the summary from all finished runs. A different protocol is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from jaxkart.collect import MAX_ATTEMPTS, _drain, _set_parent_death_signal
+
+FORMAT_VERSION = 1
+PROTOCOL_FILE = "evaluation.json"
+RUNS_DIR = "runs"
+VIDEOS_DIR = "videos"
+UNPERTURBED = "unperturbed"
+IMAGE_SHAPE = (96, 128, 3)
+BUILTIN_CONTROLLERS = {
+    "coach": "aim-point coach, drift off",
+    "coach_drift": "aim-point coach, drift on",
+    "ai": "the game's AI",
+}
+CONTROLLER_HELP = ("use coach, coach_drift, ai or [NAME=]dt:<workdir>[@best|@latest] "
+                   "(comma-separated)")
+STAT_NAMES = ("mean", "median", "std", "max", "min", "range")
+
+
+class EvaluationError(RuntimeError):
+    """Bad input to an evaluation (a clear, one-line reason); nothing was written."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Controllers and the protocol.
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller to evaluate. kind: "coach", "coach_drift", "ai" or "dt"."""
+
+    name: str  # shown in the tables; also its directory under runs/ (sanitised)
+    kind: str
+    workdir: str | None = None  # dt: the training workdir
+    which: str = "best"  # dt: "best" (lowest validation loss) or "latest" checkpoint
+    image_shape: tuple[int, int, int] = IMAGE_SHAPE  # rendered frame size (a DT: its model's)
+    checkpoint_step: int | None = None  # dt: the step of the checkpoint evaluated
+
+    @property
+    def render(self) -> bool:
+        """Whether its episodes need images (only the DT drives from them)."""
+        return self.kind == "dt"
+
+    @property
+    def env_controller(self) -> str:
+        return "ai" if self.kind == "ai" else "agent"
+
+    @property
+    def perturbable(self) -> bool:
+        """The game AI takes no actions from us, so its start cannot be perturbed."""
+        return self.kind != "ai"
+
+    @property
+    def needs_fresh_process(self) -> bool:
+        """The game AI's race depends on the races its process ran before (seed 1235: 660
+        steps as a process's first race, 619 as its second), so each AI episode runs as the
+        first race of a new process: reproducible whatever the scheduling or resumption."""
+        return self.kind == "ai"
+
+    @property
+    def dirname(self) -> str:
+        return safe_name(self.name)
+
+    def describe(self) -> dict:
+        """What identifies its runs (evaluation.json): a rerun under one name must match."""
+        out = {"kind": self.kind}
+        if self.kind == "dt":
+            out.update(workdir=self.workdir, which=self.which,
+                       checkpoint_step=self.checkpoint_step,
+                       image_shape=list(self.image_shape))
+        return out
+
+
+def safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "controller"
+
+
+def parse_controller(text: str) -> ControllerSpec:
+    """"coach" | "coach_drift" | "ai" | "[NAME=]dt:<workdir>[@best|@latest]" -> a spec.
+
+    A DT's default name is "dt:<workdir's basename>" (plus "@latest" for the latest checkpoint).
+    """
+    text = text.strip()
+    if text in BUILTIN_CONTROLLERS:
+        return ControllerSpec(name=text, kind=text)
+    name, _, rest = text.partition("=") if "=" in text.split("dt:")[0] else ("", "", text)
+    if not rest.startswith("dt:") or len(rest) <= 3:
+        raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
+    workdir, which = rest[3:], "best"
+    match = re.fullmatch(r"(.*)@(best|latest)", workdir)
+    if match:
+        workdir, which = match.group(1), match.group(2)
+    elif re.search(r"@\w+$", workdir):
+        raise EvaluationError(f"controller {text!r}: the checkpoint must be @best or @latest")
+    if not workdir:
+        raise EvaluationError(f"controller {text!r} names no workdir: {CONTROLLER_HELP}")
+    if not name:
+        name = f"dt:{Path(workdir).name or workdir}" + ("@latest" if which == "latest" else "")
+    return ControllerSpec(name=name, kind="dt", workdir=str(Path(workdir).absolute()),
+                          which=which)
+
+
+def parse_controllers(items) -> list[ControllerSpec]:
+    """A list of controller strings (or specs), or one comma-separated string -> specs."""
+    if isinstance(items, str):
+        items = [s for s in items.split(",") if s.strip()]
+    specs = [s if isinstance(s, ControllerSpec) else parse_controller(s) for s in items]
+    if not specs:
+        raise EvaluationError(f"no controllers given: {CONTROLLER_HELP}")
+    seen = {}
+    for spec in specs:
+        if spec.dirname in seen:
+            raise EvaluationError(
+                f"two controllers are both named {spec.name!r}"
+                + (f" (as {seen[spec.dirname]!r})" if seen[spec.dirname] != spec.name else "")
+                + "; name them: NAME=dt:<workdir>")
+        seen[spec.dirname] = spec.name
+    return specs
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Everything that makes two evaluations' runs comparable (a rerun must match it)."""
+
+    track: str = "lighthouse"
+    laps: int = 1
+    difficulty: int = 0  # race difficulty: the AI's level and every kart's top speed
+    max_steps: int = 850  # the time limit (reference evaluation: 850)
+    target_return: float = 500.0  # the DT's first return-to-go (reference: 500)
+    perturb: bool = True  # perturb each run's start (see the module docstring)
+    perturb_max_steps: int = 15  # perturbation: 1 to this many steps of random steering
+    base_seed: int = 1234  # run r uses seed base_seed + r
+
+    def to_dict(self) -> dict:
+        return {"format_version": FORMAT_VERSION, **asdict(self)}
+
+
+def perturbation(seed: int, max_steps: int = 15) -> np.ndarray:
+    """Run `seed`'s start perturbation: steer values float64 [n], n in [1, max_steps].
+
+    The same for every controller (it depends on the seed only).
+    """
+    rng = np.random.default_rng([seed, 0x5EED])
+    n = int(rng.integers(1, max_steps + 1))
+    return rng.uniform(-1.0, 1.0, n)
+
+
+# ----------------------------------------------------------------------------------------------
+# One episode (worker side).
+
+class _CoachDriver:
+    def __init__(self, drift: bool):
+        from jaxkart.controllers import Coach
+
+        self.coach = Coach(drift=drift)
+
+    def reset(self, seed, target_return):
+        self.coach.reset(seed)
+
+    def act(self, obs, info):
+        return self.coach.act(obs, info)
+
+    def observe(self, reward):
+        pass
+
+
+class _GameAIDriver:
+    def reset(self, seed, target_return):
+        pass
+
+    def act(self, obs, info):
+        return None  # the environment (controller="ai") lets the game drive
+
+    def observe(self, reward):
+        pass
+
+
+class _DTDriver:
+    """A trained Decision Transformer (jaxkart.policy), compiled once per worker process."""
+
+    def __init__(self, spec: ControllerSpec, protocol: Protocol):
+        from jaxkart import checkpoints, policy  # lazily: only DT workers need JAX
+
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+        self.policy = policy.make_policy_fn(config, variables,
+                                            target_return=protocol.target_return,
+                                            max_steps=protocol.max_steps)
+
+    def reset(self, seed, target_return):
+        self.policy.reset(target_return=target_return)
+
+    def act(self, obs, info):
+        return self.policy.act(obs)
+
+    def observe(self, reward):
+        self.policy.observe(reward)
+
+
+def make_driver(spec: ControllerSpec, protocol: Protocol):
+    """The object that drives `spec`'s episodes: reset(seed, target_return), act, observe."""
+    if spec.kind == "coach":
+        return _CoachDriver(drift=False)
+    if spec.kind == "coach_drift":
+        return _CoachDriver(drift=True)
+    if spec.kind == "ai":
+        return _GameAIDriver()
+    if spec.kind == "dt":
+        return _DTDriver(spec, protocol)
+    raise EvaluationError(f"unknown controller kind {spec.kind!r}")
+
+
+def _kart_can_move(world_state) -> bool:
+    """After the countdown (the same test as the environment's rescue rule)."""
+    import pystk2
+
+    world_state.update()
+    phases = pystk2.WorldState.Phase
+    return world_state.phase in (phases.GO_PHASE, phases.MUSIC_PHASE, phases.RACE_PHASE)
+
+
+def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | None,
+                 target_return: float, frames: list | None = None, progress=None) -> dict:
+    """Plays one episode of `driver` in `env` (a SuperTuxKartEnv); returns its run record.
+
+    steer_perturbation: steer values [n] applied (with acceleration 1) from the first step at
+    which the kart can move, instead of the driver's actions; the driver still sees every
+    observation and reward (a DT's context keeps its own actions for those steps). None: none.
+    frames: a list to append every observation's image to (a video). progress(steps): called
+    every 50 steps.
+    """
+    import pystk2
+
+    start = time.monotonic()
+    world = pystk2.WorldState()
+    obs, info = env.reset(seed=seed)
+    driver.reset(seed, target_return)
+    if frames is not None:
+        frames.append(obs["image"])
+    pending = list(steer_perturbation) if steer_perturbation is not None else []
+    perturb_start, perturbed, moving = None, 0, False
+    done, reported, truncated = False, 0, False
+    while not done:
+        action = driver.act(obs, info)
+        if moving and pending:
+            perturb_start = info["steps"] if perturb_start is None else perturb_start
+            action = {"steer": float(pending.pop(0)), "acceleration": 1.0, "drift": 0,
+                      "brake": 0}
+            perturbed += 1
+        obs, reward, terminated, truncated, info = env.step(action)
+        driver.observe(reward)
+        if frames is not None:
+            frames.append(obs["image"])
+        if not moving and pending:
+            moving = _kart_can_move(world)
+        done = terminated or truncated
+        if progress is not None and (info["steps"] - reported >= 50 or done):
+            progress(info["steps"] - reported)
+            reported = info["steps"]
+    wall = time.monotonic() - start
+    return {"seed": int(seed), "steps": int(info["steps"]), "return": float(info["return"]),
+            "finished": bool(info["finished"]), "truncated": bool(truncated),
+            "rescues": int(info["rescues"]), "distance": float(info["distance"]),
+            "finish_time": info["finish_time"], "perturb_steps": perturbed,
+            "perturb_start": perturb_start, "wall_s": round(wall, 3),
+            "steps_per_s": round(info["steps"] / wall, 1) if wall > 0 else None}
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to play: a run of the protocol, the unperturbed lap, or a video replay."""
+
+    controller: ControllerSpec
+    run: int | None  # None: the unperturbed lap
+    seed: int
+    perturb: bool
+    render: bool
+    record_path: str | None = None  # write the run record here (None: a video-only replay)
+    video_path: str | None = None  # write the episode's frames here as a video
+
+    @property
+    def label(self) -> str:
+        return f"{self.controller.name} {UNPERTURBED if self.run is None else f'run {self.run}'}"
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(progress_queue, protocol: Protocol, render: bool, image_shape) -> None:
+    _set_parent_death_signal()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
+    _WORKER.update(queue=progress_queue, protocol=protocol, render=render,
+                   image_shape=tuple(image_shape), envs={}, drivers={})
+
+
+def _worker_env(kind: str):
+    """This process's environment for "agent" or "ai" (one game per process, reused)."""
+    from jaxkart.env import SuperTuxKartEnv
+
+    envs, protocol = _WORKER["envs"], _WORKER["protocol"]
+    if kind not in envs:
+        envs[kind] = SuperTuxKartEnv(track=protocol.track, laps=protocol.laps,
+                                     render=_WORKER["render"], max_steps=protocol.max_steps,
+                                     controller=kind, difficulty=protocol.difficulty,
+                                     image_shape=_WORKER["image_shape"])
+    return envs[kind]
+
+
+class FatalEvaluationError(RuntimeError):
+    """A worker's error that a retry cannot fix (bad track, checkpoint, game set-up)."""
+
+
+def run_job(job: EpisodeJob) -> dict:
+    """Worker: plays `job`, writes its record (atomically) and video; returns the record."""
+    from jaxkart.game import GameSetupError
+
+    protocol: Protocol = _WORKER["protocol"]
+    spec = job.controller
+    try:
+        env = _worker_env(spec.env_controller)
+        if spec.name not in _WORKER["drivers"]:
+            _WORKER["drivers"][spec.name] = make_driver(spec, protocol)
+    except (ValueError, GameSetupError, ImportError) as e:
+        raise FatalEvaluationError(f"{spec.name}: {type(e).__name__}: {e}") from None
+    except Exception as e:
+        if type(e).__name__ == "CheckpointError":
+            raise FatalEvaluationError(f"{spec.name}: {e}") from None
+        raise
+    driver = _WORKER["drivers"][spec.name]
+    steers = (perturbation(job.seed, protocol.perturb_max_steps)
+              if job.perturb and spec.perturbable else None)
+    frames = [] if job.video_path else None
+    record = play_episode(env, driver, seed=job.seed, steer_perturbation=steers,
+                          target_return=protocol.target_return, frames=frames,
+                          progress=_WORKER["queue"].put)
+    record = {"controller": spec.name, "kind": spec.kind,
+              "run": UNPERTURBED if job.run is None else job.run,
+              "perturbed": bool(job.perturb and spec.perturbable), **record,
+              "checkpoint_step": spec.checkpoint_step, "rendered": job.render}
+    if job.video_path:
+        write_video(frames, job.video_path)
+        record["video"] = job.video_path
+    if job.record_path:
+        write_json_atomic(job.record_path, record)
+    return record
+
+
+# ----------------------------------------------------------------------------------------------
+# Files.
+
+def write_json_atomic(path, data) -> None:
+    """Writes JSON under a temporary name in the same directory, then renames it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def write_video(frames, path) -> None:
+    """frames: uint8 [H, W, 3] each, at the game's 10 steps/s -> .gif (imageio) or .mp4
+    (the system's ffmpeg, H.264); written under a temporary name, then renamed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = np.asarray(frames, np.uint8)
+    if path.suffix == ".gif":
+        import imageio.v3 as iio
+
+        buffer = io.BytesIO()
+        iio.imwrite(buffer, frames, extension=".gif", duration=100, loop=0)
+        _write_bytes_atomic(path, buffer.getvalue())
+        return
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        raise FatalEvaluationError("ffmpeg not found for an .mp4 video: install ffmpeg "
+                                   "(scripts/setup.sh) or use --video_format=gif")
+    height, width = frames.shape[1:3]
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")  # fork + exec
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    run = subprocess.run(
+        [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
+         "-s", f"{width}x{height}", "-r", "10", "-i", "-", "-c:v", "libx264",
+         "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(tmp)],
+        input=frames.tobytes(), capture_output=True)
+    if run.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(f"ffmpeg failed: {run.stderr.decode(errors='replace')[-500:]}")
+    os.replace(tmp, path)
+
+
+def run_path(out: Path, spec: ControllerSpec, run: int | None) -> Path:
+    name = UNPERTURBED if run is None else f"run_{run:04d}"
+    return out / RUNS_DIR / spec.dirname / f"{name}.json"
+
+
+def read_record(path: Path) -> dict | None:
+    """A finished run's record, or None if it is missing or unreadable (then it is redone)."""
+    try:
+        with open(path) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and "steps" in record else None
+
+
+def remove_partial_files(out: Path) -> list[Path]:
+    """Temporary files of interrupted writes (a killed run leaves them)."""
+    removed = []
+    for directory in (out / RUNS_DIR, out / VIDEOS_DIR):
+        if directory.is_dir():
+            for tmp in directory.rglob(".*.tmp*"):
+                tmp.unlink(missing_ok=True)
+                removed.append(tmp)
+    return removed
+
+
+def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) -> dict:
+    """What evaluation.json should hold after this run; refuses a mismatch, writes nothing."""
+    record = {"protocol": protocol.to_dict(), "controllers": {}}
+    path = out / PROTOCOL_FILE
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError as e:
+            raise EvaluationError(f"{path} is not valid JSON ({e}); not touching {out}") from None
+        if old.get("protocol") != record["protocol"]:
+            old_p, new_p = old.get("protocol", {}), record["protocol"]
+            changes = ", ".join(f"{k}: {old_p.get(k, '<absent>')!r} -> {new_p.get(k)!r}"
+                                for k in sorted(new_p.keys() | old_p.keys())
+                                if old_p.get(k) != new_p.get(k))
+            raise EvaluationError(
+                f"{out} holds an evaluation with a different protocol ({changes}); rerun with "
+                f"that protocol to continue it, or use another --out")
+        record["controllers"] = dict(old.get("controllers", {}))
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise EvaluationError(f"--out {out} exists and holds no {PROTOCOL_FILE} (not an "
+                              f"evaluation); refusing to write into it: use another --out")
+    for spec in specs:
+        old_spec = record["controllers"].get(spec.name)
+        if old_spec is not None and old_spec != spec.describe():
+            raise EvaluationError(
+                f"controller {spec.name!r} was evaluated in {out} as {old_spec}, now it is "
+                f"{spec.describe()}; use another --out, or another name (NAME=dt:<workdir>)")
+        record["controllers"][spec.name] = spec.describe()
+    return record
+
+
+# ----------------------------------------------------------------------------------------------
+# Checks done before anything runs.
+
+def check_track(track: str) -> None:
+    """Refuses a track the game does not have, listing the valid ones.
+
+    Fast path: the track's directory in the game's assets. Otherwise the list comes from the
+    game itself (pystk2.list_tracks), in a short-lived process: pystk2 initialises once per
+    process and this one may need another set-up later.
+    """
+    from jaxkart import game
+
+    if (game.assets_dir() / "tracks" / track / "track.xml").is_file():
+        return
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        try:
+            tracks = pool.submit(_game_tracks).result(timeout=120)
+        except game.GameSetupError as e:
+            raise EvaluationError(str(e)) from None
+    if track not in tracks:
+        raise EvaluationError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
+
+
+def _game_tracks() -> list[str]:
+    from jaxkart import env, game
+
+    game.init_game(False, IMAGE_SHAPE[1], IMAGE_SHAPE[0])
+    return env.list_tracks()
+
+
+def _checkpoint_step(workdir: Path, which: str) -> int | None:
+    directory = workdir / ("best" if which == "best" else "checkpoints")
+    steps = [int(p.name) for p in directory.iterdir() if p.name.isdigit()] \
+        if directory.is_dir() else []
+    return max(steps) if steps else None
+
+
+def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a DT's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    hint = (f"to fix: train one (python train.py --config configs/full.py --workdir "
+            f"{spec.workdir}), point dt:<workdir> at a DT training workdir"
+            + (" or try @latest" if spec.which == "best" else ""))
+    if not Path(spec.workdir).is_dir():
+        raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
+                              f"{hint}")
+    try:
+        from jaxkart import checkpoints
+    except ImportError as e:
+        raise EvaluationError(f"controller {spec.name!r}: DT controllers need "
+                              f"jaxkart.checkpoints ({e})") from None
+    try:
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+    except checkpoints.CheckpointError as e:
+        raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
+                              ) from None
+    task = config.get("task", "dt")
+    if task != "dt":
+        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
+                              f"model, not a Decision Transformer; {hint}")
+    model_config = config.model
+    if int(model_config.max_timestep) < protocol.max_steps:
+        raise EvaluationError(
+            f"controller {spec.name!r}: the model's max_timestep {model_config.max_timestep} "
+            f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
+    try:
+        _check_model_runs(model_config, variables)
+    except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
+                              f"does not fit its model ({first}); {hint}") from None
+    return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
+                   checkpoint_step=_checkpoint_step(Path(spec.workdir), spec.which))
+
+
+def _check_model_runs(model_config, variables) -> None:
+    """Traces (does not compile) the model on a one-step batch with images, as the policy."""
+    import jax
+
+    from jaxkart import models
+
+    batch = models.dummy_batch(model_config, 1, 1)
+    batch.pop("image_embeddings", None)
+    batch["images"] = jax.numpy.zeros((1, 1, *model_config.image_shape), jax.numpy.uint8)
+    model = models.DecisionTransformer(model_config)
+    jax.eval_shape(lambda v: model.apply(v, batch, train=False), variables)
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics, tables, plots.
+
+def describe(values) -> dict:
+    """mean, median, std (population, ddof 0), max, min, range of a list of numbers."""
+    x = np.asarray(list(values), np.float64)
+    if x.size == 0:
+        return {k: None for k in STAT_NAMES}
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "std": float(x.std()),
+            "max": float(x.max()), "min": float(x.min()), "range": float(x.max() - x.min())}
+
+
+def summarize(run_records) -> list[dict]:
+    """Run records -> one row per controller (in order of first appearance)::
+
+        {"controller", "kind", "runs", "steps": describe(...), "return": describe(...),
+         "finish_rate", "mean_rescues", "perturbed_runs"}
+    """
+    by_controller: dict[str, list[dict]] = {}
+    for record in run_records:
+        by_controller.setdefault(record["controller"], []).append(record)
+    rows = []
+    for name, records in by_controller.items():
+        rows.append({
+            "controller": name, "kind": records[0].get("kind"), "runs": len(records),
+            "steps": describe(r["steps"] for r in records),
+            "return": describe(r["return"] for r in records),
+            "finish_rate": float(np.mean([bool(r["finished"]) for r in records])),
+            "mean_rescues": float(np.mean([r["rescues"] for r in records])),
+            "perturbed_runs": int(sum(bool(r.get("perturbed")) for r in records)),
+        })
+    return rows
+
+
+def _fmt(value, digits=2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return f"{value:.{digits}f}"
+
+
+def protocol_lines(protocol: Protocol, runs: int) -> list[str]:
+    lines = [f"Track {protocol.track}, {protocol.laps} lap(s), difficulty "
+             f"{protocol.difficulty}; {runs} runs per controller, run r uses seed "
+             f"{protocol.base_seed} + r; time limit {protocol.max_steps} steps (a run that does "
+             f"not finish counts {protocol.max_steps}); DT target return "
+             f"{_fmt(float(protocol.target_return))}, lowered by each reward."]
+    if protocol.perturb:
+        lines.append(f"Start perturbation ON: after the countdown, 1-"
+                     f"{protocol.perturb_max_steps} steps (drawn from the run's seed) of random "
+                     f"steering at full acceleration, the same for every controller, counted "
+                     f"in the steps. The game AI cannot be given actions (pystk2), so its runs "
+                     f"are not perturbed; they differ by the race seed.")
+    else:
+        lines.append("Start perturbation OFF: a deterministic controller drives the same lap "
+                     "in every run.")
+    return lines
+
+
+def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protocol,
+                    runs: int) -> str:
+    """The results as Markdown: steps (Table 7), returns, and the unperturbed lap."""
+    out = [f"# Evaluation on {protocol.track}", ""]
+    out += [f"{line}  " for line in protocol_lines(protocol, runs)] + [""]
+    out += ["## Steps (Table 7)", "",
+            "| Controller | Runs | Mean | Median | Std | Max | Min | Range | Finish rate "
+            "| Mean rescues |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for row in rows:
+        s = row["steps"]
+        out.append(f"| {row['controller']} | {row['runs']} | "
+                   + " | ".join(_fmt(s[k]) for k in STAT_NAMES)
+                   + f" | {row['finish_rate']:.2f} | {row['mean_rescues']:.2f} |")
+    out += ["", "## Returns", "",
+            "| Controller | Mean | Median | Std | Max | Min | Range |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for row in rows:
+        r = row["return"]
+        out.append(f"| {row['controller']} | " + " | ".join(_fmt(r[k]) for k in STAT_NAMES)
+                   + " |")
+    title = (f"## Unperturbed lap (seed {protocol.base_seed}, no perturbation)"
+             + ("" if protocol.perturb else ": run 0 above"))
+    out += ["", title, "", "| Controller | Steps | Return | Finished | Rescues |",
+            "| --- | --- | --- | --- | --- |"]
+    for record in unperturbed:
+        out.append(f"| {record['controller']} | {record['steps']} | {record['return']:.2f} | "
+                   f"{'yes' if record['finished'] else 'no'} | {record['rescues']} |")
+    return "\n".join(out) + "\n"
+
+
+def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int) -> str:
+    text = markdown_tables(rows, unperturbed, protocol, runs)
+    _write_bytes_atomic(Path(path), text.encode())
+    return text
+
+
+def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None = None) -> None:
+    """Bar chart of the median of `key` ("steps" or "return") per controller, with min/max
+    error bars (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [row["controller"] for row in rows]
+    medians = np.array([row[key]["median"] for row in rows], np.float64)
+    low = medians - np.array([row[key]["min"] for row in rows], np.float64)
+    high = np.array([row[key]["max"] for row in rows], np.float64) - medians
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(rows) + 1.5), 4.0), dpi=100)
+    bars = ax.bar(range(len(rows)), medians, yerr=[low, high], capsize=6,
+                  color="tab:blue", alpha=0.8, error_kw={"elinewidth": 1.2})
+    for bar, value in zip(bars, medians, strict=True):  # inside the bar: clear of the bars
+        ax.annotate(_fmt(float(value), 1), (bar.get_x() + bar.get_width() / 2, value / 2),
+                    ha="center", va="center", fontsize=9, color="white")
+    ax.set_xticks(range(len(rows)), names, rotation=20 if len(rows) > 3 else 0, ha="right"
+                  if len(rows) > 3 else "center")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or f"median {key} (error bars: min / max)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    _write_bytes_atomic(Path(path), buffer.getvalue())
+
+
+CSV_FIELDS = ("controller", "kind", "run", "seed", "perturbed", "perturb_steps",
+              "perturb_start", "steps", "return", "finished", "truncated", "rescues",
+              "distance", "finish_time", "checkpoint_step", "wall_s", "steps_per_s")
+
+
+def write_runs_csv(path, records) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, CSV_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for record in records:
+        writer.writerow(record)
+    _write_bytes_atomic(Path(path), buffer.getvalue().encode())
+
+
+def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
+                  controllers: dict | None = None, videos: dict | None = None) -> dict:
+    """Writes runs.csv, summary.json, results.md and the two plots; returns the summary."""
+    out = Path(out)
+    rows = summarize(run_records)
+    write_runs_csv(out / "runs.csv", list(run_records) + [
+        r for r in unperturbed if r.get("run") == UNPERTURBED])
+    markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs)
+    plot_bars(rows, "steps", out / "median_steps.png", "steps (lower is faster)",
+              f"median steps, {runs} runs on {protocol.track} (error bars: min, max)")
+    plot_bars(rows, "return", out / "median_return.png", "return",
+              f"median return, {runs} runs on {protocol.track} (error bars: min, max)")
+    summary = {"protocol": protocol.to_dict(), "runs_per_controller": runs,
+               "controllers": controllers or {}, "table": rows,
+               "unperturbed": [{k: r[k] for k in ("controller", "seed", "steps", "return",
+                                                  "finished", "rescues")}
+                               for r in unperturbed],
+               "unperturbed_source": "extra run" if protocol.perturb else "run 0",
+               "std": "population (ddof=0)", "videos": videos or {},
+               "notes": protocol_lines(protocol, runs), "markdown": markdown}
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation (main side).
+
+def plan_jobs(out: Path, specs, protocol: Protocol, runs: int, video: str | None) -> list:
+    """The episodes still to play: missing runs, the missing unperturbed lap, videos."""
+    jobs = []
+    for spec in specs:
+        for run in range(runs):
+            path = run_path(out, spec, run)
+            video_path = (out / VIDEOS_DIR / f"{spec.dirname}.{video}"
+                          if video and run == 0 else None)
+            want_video = video_path is not None and not video_path.exists()
+            if read_record(path) is None:
+                # A DT's run 0 is rendered anyway: its video comes from the same episode.
+                combine = want_video and spec.render
+                jobs.append(EpisodeJob(spec, run, protocol.base_seed + run, protocol.perturb,
+                                       render=spec.render, record_path=str(path),
+                                       video_path=str(video_path) if combine else None))
+                want_video = want_video and not combine
+            if want_video:  # replays run 0 (the game is deterministic), rendered
+                jobs.append(EpisodeJob(spec, run, protocol.base_seed + run, protocol.perturb,
+                                       render=True, video_path=str(video_path)))
+        if protocol.perturb and read_record(run_path(out, spec, None)) is None:
+            jobs.append(EpisodeJob(spec, None, protocol.base_seed, False, render=spec.render,
+                                   record_path=str(run_path(out, spec, None))))
+    return jobs
+
+
+def _run_jobs(jobs: list[EpisodeJob], protocol: Protocol, workers: int, bar) -> list[str]:
+    """Plays the jobs in worker processes, one pool per (render, image size); retries a job
+    whose game crashed up to MAX_ATTEMPTS times. Returns the labels of jobs that failed."""
+    # Spawned workers exec a fresh interpreter: JAX's fork warning (a DT was checked here) does
+    # not apply.
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+    context = mp.get_context("spawn")
+    progress = context.Queue()
+    groups: dict[tuple, list[EpisodeJob]] = {}
+    for job in jobs:
+        shape = job.controller.image_shape if job.render else IMAGE_SHAPE
+        fresh = job.controller.needs_fresh_process
+        groups.setdefault((job.render, tuple(shape), fresh), []).append(job)
+    attempts = {id(job): 0 for job in jobs}
+    failed, steps, start = [], 0, time.monotonic()
+    for (render, shape, fresh), pending in sorted(groups.items(), key=lambda kv: kv[0]):
+        while pending:
+            pool = ProcessPoolExecutor(max(1, min(workers, len(pending))), mp_context=context,
+                                       initializer=_worker_init,
+                                       initargs=(progress, protocol, render, shape),
+                                       max_tasks_per_child=1 if fresh else None)
+            futures = {}
+            for job in pending:
+                attempts[id(job)] += 1
+                futures[pool.submit(run_job, job)] = job
+            pending = []
+            try:
+                while futures:
+                    done, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
+                    steps += _drain(progress)
+                    bar.set_postfix_str(f"{steps / max(time.monotonic() - start, 1e-9):.0f} "
+                                        "steps/s")
+                    broken = False
+                    for future in done:
+                        job = futures.pop(future)
+                        try:
+                            record = future.result()
+                        except FatalEvaluationError as e:
+                            pool.shutdown(wait=False, cancel_futures=True)
+                            raise EvaluationError(str(e)) from None
+                        except BrokenProcessPool:
+                            broken = True
+                            pending.append(job)
+                            continue
+                        except Exception as e:  # a game error: retry the episode
+                            bar.write(f"  {job.label} failed: {type(e).__name__}: {e}")
+                            pending.append(job)
+                            continue
+                        bar.update(1)
+                        bar.write(_run_line(job, record))
+                    if broken:
+                        pending.extend(futures.values())
+                        futures = {}
+                        bar.write("  a game process died; restarting workers and redoing its "
+                                  "episodes")
+            finally:
+                pool.shutdown(wait=not pending and not futures, cancel_futures=True)
+            for job in list(pending):
+                if attempts[id(job)] >= MAX_ATTEMPTS:
+                    pending.remove(job)
+                    failed.append(job.label)
+    steps += _drain(progress)
+    return failed
+
+
+def _run_line(job: EpisodeJob, record: dict) -> str:
+    what = "video " if job.record_path is None else ""
+    perturbed = (f", perturbed {record['perturb_steps']} steps from step "
+                 f"{record['perturb_start']}" if record["perturb_steps"] else "")
+    return (f"  {what}{job.label} (seed {job.seed}{perturbed}): {record['steps']} steps, "
+            f"return {record['return']:.1f}, finished={record['finished']}, "
+            f"rescues={record['rescues']}, {record['wall_s']:.1f} s")
+
+
+def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
+             max_steps: int = 850, target_return: float = 500.0, perturb: bool = True,
+             perturb_max_steps: int = 15, base_seed: int = 1234, laps: int = 1,
+             difficulty: int = 0, workers: int = 0, video: str | None = None,
+             quiet: bool = False) -> dict:
+    """Evaluates `controllers` (strings as on the command line, or ControllerSpecs) on the
+    protocol and writes the results to `out`; returns the summary (see `write_results`).
+
+    Resumable: finished runs in `out` are kept and not rerun. Raises EvaluationError (nothing
+    written) for an unknown controller or track, a bad checkpoint, or a different protocol.
+    video: None, "mp4" or "gif" (run 0 of each controller).
+    """
+    from tqdm import tqdm
+
+    if runs < 1:
+        raise EvaluationError(f"--runs must be at least 1, not {runs}")
+    if max_steps < 1 or perturb_max_steps < 1:
+        raise EvaluationError("--max_steps and --perturb_max_steps must be at least 1")
+    if video not in (None, "mp4", "gif"):
+        raise EvaluationError(f"video format must be mp4 or gif, not {video!r}")
+    protocol = Protocol(track=track, laps=int(laps), difficulty=int(difficulty),
+                        max_steps=int(max_steps), target_return=float(target_return),
+                        perturb=bool(perturb), perturb_max_steps=int(perturb_max_steps),
+                        base_seed=int(base_seed))
+    out = Path(out)
+    specs = parse_controllers(controllers)
+    check_track(track)
+    specs = [check_dt(s, protocol) if s.kind == "dt" else s for s in specs]
+    record = check_out_dir(out, protocol, specs)
+
+    # --- everything checked: from here on the output directory is written ---------------------
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / PROTOCOL_FILE, record)
+    removed = remove_partial_files(out)
+    jobs = plan_jobs(out, specs, protocol, runs, video)
+    total = len(specs) * (runs + (1 if protocol.perturb else 0))
+    extra = sum(job.record_path is None for job in jobs)
+    workers = int(workers) or os.cpu_count() or 1
+    log = (lambda *a: None) if quiet else (lambda msg: print(msg, flush=True))
+    log(f"evaluate: {len(specs)} controller(s) x {runs} runs"
+        + (" + the unperturbed lap" if protocol.perturb else "") + f" in {out}: "
+        f"{total - (len(jobs) - extra)} done, {len(jobs) - extra} to run"
+        + (f" (+{extra} video replays)" if extra else "")
+        + f" on up to {workers} worker(s)" + (f"; removed {len(removed)} partial files"
+                                              if removed else ""))
+    start = time.monotonic()
+    bar = tqdm(total=total + extra, initial=total - (len(jobs) - extra), unit="run",
+               dynamic_ncols=True, disable=True if quiet else None, file=sys.stderr)
+    try:
+        failed = _run_jobs(jobs, protocol, workers, bar) if jobs else []
+    except KeyboardInterrupt:
+        bar.close()
+        print("evaluate: interrupted; finished runs are kept: rerun the same command to "
+              "continue", file=sys.stderr, flush=True)
+        os._exit(130)  # the workers die with this process (parent-death signal)
+    finally:
+        bar.close()
+    if failed:
+        raise EvaluationError(f"{', '.join(failed)} failed {MAX_ATTEMPTS} times; see the "
+                              "messages above, then rerun the same command")
+
+    # --- the summary, from every finished run ---------------------------------------------------
+    records, unperturbed, videos = [], [], {}
+    for spec in specs:
+        records += [read_record(run_path(out, spec, run)) for run in range(runs)]
+        unperturbed.append(read_record(run_path(out, spec, None if protocol.perturb else 0)))
+        video_path = out / VIDEOS_DIR / f"{spec.dirname}.{video}" if video else None
+        if video_path is not None and video_path.exists():
+            videos[spec.name] = str(video_path)
+    if any(r is None for r in records + unperturbed):
+        raise EvaluationError(f"some runs are missing in {out}; rerun the same command")
+    summary = write_results(out, records, unperturbed, protocol, runs,
+                            controllers={s.name: s.describe() for s in specs}, videos=videos)
+    summary["seconds"] = round(time.monotonic() - start, 1)
+    log("")
+    log(summary["markdown"])
+    log(f"evaluate: wrote {out / 'results.md'}, runs.csv, summary.json, median_steps.png, "
+        f"median_return.png" + (f", {len(videos)} video(s)" if videos else "")
+        + f" ({summary['seconds']} s)")
+    return summary

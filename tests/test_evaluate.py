@@ -1,0 +1,310 @@
+"""Evaluation: statistics against plain Python, controller parsing, the perturbation, and
+`evaluate.py` end to end against the real game (tables, plots, resumption, errors, a DT)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxkart import evaluate as ev
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def evaluate_py(*args, timeout=600):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("XLA_FLAGS", None)
+    return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def file_states(directory: Path) -> dict:
+    """{relative path: (inode, mtime_ns)} of every file under `directory`."""
+    return {str(p.relative_to(directory)): (p.stat().st_ino, p.stat().st_mtime_ns)
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def assert_one_line_error(run, *needles):
+    assert run.returncode != 0
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("evaluate.py: error:"), run.stderr[-2000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def table_rows(markdown: str, heading: str) -> list[list[str]]:
+    """The body rows of the Markdown table under `heading` (cells stripped)."""
+    lines = markdown.split(heading, 1)[1].splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = []
+    for line in lines[first + 2:]:  # after the header and the --- line
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return rows
+
+
+# --- no game ------------------------------------------------------------------------------------
+
+def _record(controller, run, steps, ret, finished, rescues):
+    return {"controller": controller, "kind": "coach", "run": run, "seed": 1234 + run,
+            "steps": steps, "return": ret, "finished": finished, "rescues": rescues,
+            "perturbed": True}
+
+
+def test_summary_statistics_match_plain_python(tmp_path):
+    rng = np.random.default_rng(0)
+    records, expected = [], {}
+    for name, n in (("fast", 7), ("slow", 4), ("one", 1)):
+        steps = [int(s) for s in rng.integers(580, 700, n)]
+        returns = [float(r) for r in rng.normal(250, 20, n)]
+        finished = [bool(f) for f in rng.random(n) < 0.7]
+        rescues = [int(r) for r in rng.integers(0, 3, n)]
+        records += [_record(name, i, *values)
+                    for i, values in enumerate(zip(steps, returns, finished, rescues, strict=True))]
+        expected[name] = (steps, returns, finished, rescues)
+    rng.shuffle(records)  # rows come in order of first appearance, runs in any order
+
+    rows = ev.summarize(records)
+    assert sorted(row["controller"] for row in rows) == ["fast", "one", "slow"]
+    for row in rows:
+        steps, returns, finished, rescues = expected[row["controller"]]
+        assert row["runs"] == len(steps)
+        for key, values in (("steps", steps), ("return", returns)):
+            stats = row[key]
+            assert stats["mean"] == pytest.approx(statistics.mean(values))
+            assert stats["median"] == pytest.approx(statistics.median(values))
+            assert stats["std"] == pytest.approx(statistics.pstdev(values))  # population std
+            assert stats["max"] == max(values) and stats["min"] == min(values)
+            assert stats["range"] == pytest.approx(max(values) - min(values))
+        assert row["finish_rate"] == pytest.approx(sum(finished) / len(finished))
+        assert row["mean_rescues"] == pytest.approx(sum(rescues) / len(rescues))
+
+    # The files: one row per controller in each table, plots non-empty PNGs.
+    protocol = ev.Protocol()
+    unperturbed = [dict(_record(name, 0, 600, 280.0, True, 0), run=ev.UNPERTURBED)
+                   for name in ("fast", "slow", "one")]
+    summary = ev.write_results(tmp_path, records, unperturbed, protocol, runs=7)
+    markdown = (tmp_path / "results.md").read_text()
+    for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
+        assert sorted(r[0] for r in table_rows(markdown, heading)) == ["fast", "one", "slow"]
+    fast = [r for r in table_rows(markdown, "## Steps") if r[0] == "fast"][0]
+    assert float(fast[3]) == statistics.median(expected["fast"][0])
+    for png in ("median_steps.png", "median_return.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(tmp_path / "runs.csv") as f:
+        assert len(list(csv.DictReader(f))) == len(records) + 3
+    assert json.loads((tmp_path / "summary.json").read_text())["table"] == summary["table"]
+
+
+def test_parse_controllers():
+    specs = ev.parse_controllers("coach,coach_drift,ai,dt:runs/full,mine=dt:runs/full@latest")
+    assert [s.name for s in specs] == ["coach", "coach_drift", "ai", "dt:full", "mine"]
+    assert [s.kind for s in specs] == ["coach", "coach_drift", "ai", "dt", "dt"]
+    assert specs[3].which == "best" and specs[4].which == "latest"
+    assert specs[3].workdir == str((Path("runs") / "full").absolute())
+    assert [s.render for s in specs] == [False, False, False, True, True]
+    assert ev.parse_controller("dt:runs/full@latest").name == "dt:full@latest"
+    with pytest.raises(ev.EvaluationError, match="unknown controller 'coachh'"):
+        ev.parse_controllers(["coachh"])
+    with pytest.raises(ev.EvaluationError, match="@best or @latest"):
+        ev.parse_controllers(["dt:runs/full@newest"])
+    with pytest.raises(ev.EvaluationError, match="both named"):
+        ev.parse_controllers(["dt:a/full", "dt:b/full"])
+
+
+def test_perturbation_depends_on_the_seed_only():
+    a, b = ev.perturbation(1234), ev.perturbation(1234)
+    np.testing.assert_array_equal(a, b)
+    draws = [ev.perturbation(1234 + r, 15) for r in range(50)]
+    assert all(1 <= len(d) <= 15 and np.all(np.abs(d) <= 1) for d in draws)
+    assert len({len(d) for d in draws}) > 5
+
+
+def test_errors_without_the_game(tmp_path):
+    out = tmp_path / "out"
+    assert_one_line_error(evaluate_py("--controllers", "coach,bogus", "--out", out),
+                          "unknown controller 'bogus'", "coach_drift")
+    assert_one_line_error(evaluate_py("--controllers", "dt:" + str(tmp_path / "nowhere"),
+                                      "--out", out), "no training workdir", "train.py")
+    assert not out.exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("not an evaluation")
+    assert_one_line_error(evaluate_py("--controllers", "coach", "--out", tmp_path / "mine"),
+                          "refusing to write")
+    assert os.listdir(tmp_path / "mine") == ["notes.txt"]
+
+
+# --- the real game --------------------------------------------------------------------------
+
+@pytest.mark.game
+def test_short_evaluation_tables_plots_resumption(tmp_path):
+    out = tmp_path / "eval"
+    args = ["--controllers", "coach,coach_drift,ai", "--runs", 2, "--max_steps", 120,
+            "--out", out]
+    run = evaluate_py(*args)
+    assert run.returncode == 0, run.stderr[-3000:]
+    for name in ("results.md", "runs.csv", "summary.json", "evaluation.json"):
+        assert (out / name).is_file()
+    for png in ("median_steps.png", "median_return.png"):
+        assert (out / png).stat().st_size > 1000
+    markdown = (out / "results.md").read_text()
+    assert markdown in run.stdout  # printed too
+    for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
+        assert [r[0] for r in table_rows(markdown, heading)] == ["coach", "coach_drift", "ai"]
+    assert "Start perturbation ON" in markdown
+
+    def record(name, run):
+        return json.loads((out / "runs" / name / f"{run}.json").read_text())
+
+    coach = [record("coach", f"run_{r:04d}") for r in range(2)]
+    unperturbed = record("coach", "unperturbed")
+    assert all(r["steps"] == 120 and r["truncated"] for r in coach)  # the time limit
+    # The deterministic coach drives different runs: the seeded start perturbation.
+    assert coach[0]["return"] != coach[1]["return"]
+    assert all(r["perturbed"] and r["perturb_steps"] >= 1 for r in coach)
+    assert all(r["perturb_start"] >= 40 for r in coach)  # after the countdown
+    assert not unperturbed["perturbed"] and unperturbed["perturb_steps"] == 0
+    assert unperturbed["return"] not in (coach[0]["return"], coach[1]["return"])
+    # ... the same perturbation for every controller that takes actions; none for the AI.
+    drift = record("coach_drift", "run_0000")
+    assert drift["perturb_steps"] == coach[0]["perturb_steps"] == len(ev.perturbation(1234))
+    assert record("ai", "run_0000")["perturb_steps"] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["protocol"]["perturb"] and summary["protocol"]["max_steps"] == 120
+    assert [u["controller"] for u in summary["unperturbed"]] == ["coach", "coach_drift", "ai"]
+
+    # Resumption: delete two runs; the rerun redoes exactly those, the rest untouched.
+    ai_unperturbed = record("ai", "unperturbed")
+    (out / "runs" / "coach" / "run_0001.json").unlink()
+    (out / "runs" / "ai" / "unperturbed.json").unlink()
+    runs_before = file_states(out / "runs")
+    again = evaluate_py(*args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "7 done, 2 to run" in again.stdout
+    runs_after = file_states(out / "runs")
+    assert set(runs_after) - set(runs_before) == {"coach/run_0001.json", "ai/unperturbed.json"}
+    assert {k: runs_after[k] for k in runs_before} == runs_before
+    # Redone runs are the same runs: the coach is deterministic, and every AI episode is its
+    # process's first race (the AI's race depends on the races run before it in a process).
+    timing = ("wall_s", "steps_per_s")
+    for redone, original in ((record("coach", "run_0001"), coach[1]),
+                             (record("ai", "unperturbed"), ai_unperturbed)):
+        assert ({k: v for k, v in redone.items() if k not in timing}
+                == {k: v for k, v in original.items() if k not in timing})
+    assert (out / "results.md").read_text().count("| coach |") == 3
+
+    # A changed protocol is refused, nothing touched.
+    everything = file_states(out)
+    assert_one_line_error(evaluate_py(*args[:-4], "--max_steps", 100, "--out", out),
+                          "different protocol", "max_steps: 120 -> 100")
+    assert_one_line_error(evaluate_py(*args, "--no-perturb"), "perturb: True -> False")
+    assert file_states(out) == everything
+
+    # Without perturbation the deterministic coach drives the same lap every run.
+    plain = tmp_path / "plain"
+    run = evaluate_py("--controllers", "coach", "--runs", 2, "--max_steps", 120, "--no-perturb",
+                      "--out", plain)
+    assert run.returncode == 0, run.stderr[-3000:]
+    a, b = (json.loads((plain / "runs" / "coach" / f"run_000{r}.json").read_text())
+            for r in range(2))
+    assert (a["steps"], a["return"]) == (b["steps"], b["return"])
+    assert a["return"] == unperturbed["return"]
+    assert not (plain / "runs" / "coach" / "unperturbed.json").exists()  # run 0 is that lap
+    assert "Start perturbation OFF" in (plain / "results.md").read_text()
+
+
+@pytest.mark.game
+def test_unknown_track_lists_the_valid_ones(tmp_path):
+    run = evaluate_py("--controllers", "coach", "--track", "lighthose", "--out", tmp_path / "o")
+    assert_one_line_error(run, "unknown track 'lighthose'", "lighthouse")
+    assert not (tmp_path / "o").exists()
+
+
+# --- a Decision Transformer, end to end -----------------------------------------------------
+
+@pytest.fixture(scope="module")
+def dt_workdir(tmp_path_factory):
+    """A tiny DT trained for one step on synthetic 96x128 episodes (best and latest)."""
+    from conftest import write_synthetic_store
+
+    from configs import default
+    from jaxkart import training
+
+    base = tmp_path_factory.mktemp("dt")
+    store = write_synthetic_store(base / "store", num_episodes=3, min_steps=10, max_steps=16,
+                                  seed=2)
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.window = "episode"
+    config.data.batch_size = 2
+    config.model.context_length = 16
+    config.train.update(steps=1, eval_every=1, checkpoint_every=1, progress_bar=False,
+                        max_eval_batches=1)
+    training.train_and_evaluate(config, base / "dt")
+    return base / "dt"
+
+
+@pytest.mark.game
+@pytest.mark.slow
+def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
+    out = tmp_path / "eval"
+    # Two episodes each (run 0 and the unperturbed lap): rendered DT episodes are slow here.
+    run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach", "--runs", 1,
+                      "--max_steps", 60, "--video", "--video_format", "gif", "--out", out)
+    assert run.returncode == 0, run.stderr[-3000:]
+    markdown = (out / "results.md").read_text()
+    for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
+        assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach"]
+    records = [json.loads((out / "runs" / "tiny" / f"{r}.json").read_text())
+               for r in ("run_0000", "unperturbed")]
+    assert all(r["rendered"] and r["steps"] == 60 and r["checkpoint_step"] == 1
+               for r in records)
+    perturbed, unperturbed = records
+    # The time limit cuts the perturbation short: it starts after the ~50-step countdown.
+    assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
+                                             60 - perturbed["perturb_start"])
+    assert unperturbed["perturb_steps"] == 0 and perturbed["return"] != unperturbed["return"]
+    controllers = json.loads((out / "evaluation.json").read_text())["controllers"]
+    assert controllers["tiny"]["which"] == "latest" and controllers["coach"] == {"kind": "coach"}
+    # One video each: the DT's from its rendered run 0, the coach's from a rendered replay.
+    for name in ("tiny", "coach"):
+        assert (out / "videos" / f"{name}.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    assert "video coach run 0" in run.stdout and "video tiny" not in run.stdout
+
+    # Bad checkpoints: one line saying what to do.
+    (tmp_path / "empty").mkdir()
+    assert_one_line_error(evaluate_py("--controllers", f"dt:{tmp_path / 'empty'}", "--out",
+                                      tmp_path / "o"), "no best checkpoint", "train.py")
+    assert_one_line_error(evaluate_py("--controllers", f"dt:{dt_workdir}", "--max_steps", 5000,
+                                      "--out", tmp_path / "o"), "max_timestep")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_incompatible_checkpoints_are_refused(dt_workdir, monkeypatch):
+    from jaxkart import checkpoints
+
+    spec = ev.parse_controller(f"dt:{dt_workdir}")
+    checked = ev.check_dt(spec, ev.Protocol())
+    assert checked.checkpoint_step == 1 and checked.image_shape == (96, 128, 3)
+    config, variables = checkpoints.load_for_inference(dt_workdir)
+
+    wider = config.copy_and_resolve_references()
+    wider.model.embed_dim = 48  # the variables are for 32
+    monkeypatch.setattr(checkpoints, "load_for_inference", lambda *a: (wider, variables))
+    with pytest.raises(ev.EvaluationError, match="does not fit its model.*train.py"):
+        ev.check_dt(spec, ev.Protocol())
+    autoencoder = config.copy_and_resolve_references()
+    autoencoder.task = "autoencoder"
+    monkeypatch.setattr(checkpoints, "load_for_inference", lambda *a: (autoencoder, variables))
+    with pytest.raises(ev.EvaluationError, match="not a Decision Transformer"):
+        ev.check_dt(spec, ev.Protocol())
