@@ -1,13 +1,14 @@
 """Trains the autoencoder or a Decision Transformer; all logic is in jaxkart.training.
 
     python train.py --config configs/autoencoder.py --workdir runs/ae --config.data.store=data/episodes
-    python train.py --config configs/full.py --workdir runs/full \
+    python train.py --config configs/full.py --workdir runs/full \\
         --config.init_encoder_from=runs/ae --config.data.store=data/episodes
 
 Rerunning the same command resumes from the workdir's latest checkpoint. Any config field can
 be overridden: --config.train.steps=1000, --config.model.frozen_encoder=True, ...
 """
 
+import ast
 import logging
 import sys
 
@@ -20,19 +21,44 @@ flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and plo
 FLAGS = flags.FLAGS
 
 
+def parse_flags(argv):
+    """absl's parsing, with a bad flag or config override reported as one line."""
+    try:
+        return FLAGS(argv)
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:
+        message = str(e)
+        if message[:1] in "'\"" and message[-1:] == message[:1]:  # a repr()'d message
+            message = ast.literal_eval(message)
+        if isinstance(e, AttributeError):
+            message = f"unknown config field {message}"
+        if "Traceback" in message:  # an error inside the config file: keep its last line
+            message = message.split("Traceback")[0] + _last_line(message)
+        sys.exit(f"train.py: error: {' '.join(message.split())}")
+
+
+def _last_line(text):
+    return [line for line in text.splitlines() if line.strip()][-1].strip()
+
+
 def main(argv):
     if len(argv) > 1:
         sys.exit(f"train.py: error: unexpected arguments {argv[1:]}")
-    # Orbax logs every save step at INFO; keep its warnings, drop the rest.
+    # Orbax logs every save step at INFO, jax its backend search: keep their warnings only.
     logging.getLogger("absl").addFilter(
         lambda record: record.levelno >= logging.WARNING or "orbax" not in record.pathname)
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
     from jaxkart import training
 
     try:
-        training.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+        config = FLAGS.config
+        config.task  # noqa: B018 - a config file that failed to load raises only when read
+    except Exception as e:  # noqa: BLE001 - any failure of the user's config file
+        sys.exit(f"train.py: error: cannot load --config: {_last_line(str(e))}")
+    try:
+        training.train_and_evaluate(config, FLAGS.workdir)
     except training.USER_ERRORS as e:
         sys.exit(f"train.py: error: {e}")
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

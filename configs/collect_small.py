@@ -1,4 +1,5 @@
-"""The small default collection: a few rendered laps of lighthouse, coach and game AI.
+"""The small default collection: 8 rendered laps of lighthouse: the coach (drift on and off, three
+noise levels) and the game AI.
 
     python collect.py --config configs/collect_small.py
 """
@@ -18,9 +19,8 @@ def get_config():
     config.workers = 0  # worker processes, one game each (0: one per core)
     # Groups of episodes, in order: controller "coach" (drift, noise_level 0 / 0.5 / 1) or "ai".
     config.schedule = [
-        dict(controller="coach", drift=True, noise_level=0.0, episodes=1),
-        dict(controller="coach", drift=False, noise_level=0.0, episodes=1),
-        dict(controller="coach", drift=True, noise_level=0.5, episodes=1),
-        dict(controller="coach", drift=False, noise_level=1.0, episodes=1),
-    ]
+        dict(controller="coach", drift=drift, noise_level=level, episodes=1)
+        for drift in (True, False)
+        for level in (0.0, 0.5, 1.0)
+    ] + [dict(controller="ai", episodes=2)]
     return config

@@ -46,6 +46,8 @@ def get_config(arg=None):
     # "sliding": every K = model.context_length step window (the original DT's)
     config.data.pad_side = "right"  # where padding goes: "right" (after) or "left" (before)
     config.data.long_episodes = "error"  # whole-episode mode, episode > context: error|truncate|skip
+    config.data.pad_multiple = 0  # whole-episode mode: 0 pads to model.context_length; N > 0 pads
+    # to the longest episode rounded up to a multiple of N (less compute spent on padding)
     config.data.batch_size = 8  # examples (sequences, or frames for the AE) per step, all devices
     config.data.horizontal_flip = True  # autoencoder only: mirror frames with probability 1/2
     config.data.num_workers = 0  # grain worker processes reading batches (0: in this process)

@@ -1,6 +1,7 @@
 """What the paper's configs share: the reference model sizes and its DT training recipe.
 
-Not a config by itself: autoencoder.py, nodrift.py, drift.py and full.py call `paper_config`.
+autoencoder.py, nodrift.py, drift.py and full.py call `paper_config`; as a config by itself it
+is the FullModel trained from a random encoder.
 """
 
 from configs import default
@@ -19,6 +20,7 @@ def paper_config(config, arg=None):
     config.model.rtg_scale = 100.0  # the paper fed raw returns (~300); scaled here for stability
     config.data.window = "episode"  # whole-episode context, right-padded with a mask
     config.data.long_episodes = "skip"  # timed-out episodes (up to 1500 steps) are left out
+    config.data.pad_multiple = 64  # pad to the longest kept episode (~600-700), not 1024
     config.data.batch_size = 1  # one whole episode per step
     config.optim.learning_rate = 1e-4  # paper: AdamW lr 1e-4
     config.optim.warmup_steps = 100 * STEPS_PER_EPOCH  # paper: linear warmup over 100 epochs
@@ -40,3 +42,7 @@ def paper_config(config, arg=None):
     elif arg:
         raise ValueError(f"unknown config argument {arg!r}; the only one is 'runlocal'")
     return config
+
+
+def get_config(arg=None):
+    return paper_config(default.get_config(), arg)

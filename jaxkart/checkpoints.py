@@ -92,7 +92,8 @@ def check_workdir(workdir: str | os.PathLike, config: ml_collections.ConfigDict)
         try:
             old = json.loads(config_file.read_text())
         except ValueError as e:
-            raise CheckpointError(f"{config_file} is not valid JSON ({e}); not touching {workdir}")
+            raise CheckpointError(
+                f"{config_file} is not valid JSON ({e}); not touching {workdir}") from None
         new = config_to_dict(config)
         differences = config_differences(old, new, RESUMABLE_CHANGES)
         if differences:
@@ -133,11 +134,17 @@ def _write_json(path: Path, data) -> None:
 # ----------------------------------------------------------------------------------------------
 # Saving and restoring a run.
 
-def abstract_like(tree: Any) -> Any:
-    """ShapeDtypeStructs (with the arrays' shardings) to restore a checkpoint into."""
-    return jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
-        tree)
+def abstract_like(tree: Any, sharding: jax.sharding.Sharding | None = None) -> Any:
+    """ShapeDtypeStructs to restore a checkpoint into, placed by `sharding` (default: the
+    arrays' own shardings)."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+        x.shape, x.dtype, sharding=sharding or getattr(x, "sharding", None)), tree)
+
+
+def has_checkpoint(workdir: str | os.PathLike) -> bool:
+    """Whether `workdir` holds a finished full checkpoint (orbax names them by step)."""
+    directory = Path(workdir) / LATEST_DIR
+    return directory.is_dir() and any(p.name.isdigit() for p in directory.iterdir())
 
 
 class Checkpoints:
@@ -147,11 +154,13 @@ class Checkpoints:
         workdir = Path(workdir).absolute()
         self.latest = ocp.CheckpointManager(
             workdir / LATEST_DIR,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                                 cleanup_tmp_directories=True))
         self.best = ocp.CheckpointManager(
             workdir / BEST_DIR,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=1, create=True, best_fn=lambda m: m[VAL_LOSS], best_mode="min"))
+                max_to_keep=1, create=True, best_fn=lambda m: m[VAL_LOSS], best_mode="min",
+                cleanup_tmp_directories=True))
 
     def latest_step(self) -> int | None:
         return self.latest.latest_step()
@@ -277,6 +286,7 @@ def load_for_inference(workdir: str | os.PathLike,
                               f"this code reads {FORMAT_VERSION}")
     config = config_from_dict(restored.config)
     tree = restored[item]
+    where = f"checkpoint {directory}/{step}"
     if which == "latest":  # {"state": TrainState fields, "encoder": frozen encoder or None}
         state, encoder = tree["state"], tree.get("encoder")
         variables = {"params": dict(state["params"]), "batch_stats": dict(state["batch_stats"])}
@@ -285,7 +295,20 @@ def load_for_inference(workdir: str | os.PathLike,
             variables["batch_stats"]["encoder"] = encoder["batch_stats"]
     else:
         variables = {k: v for k, v in tree.items() if v is not None}
+    require_same_structure(expected_variables(config), variables, where)
     return config, variables
+
+
+def expected_variables(config: ml_collections.ConfigDict) -> Any:
+    """Shapes of the variables a policy applies for `config` (a frozen encoder included)."""
+    from jaxkart import models  # here: checkpoints itself needs no model
+
+    model_config = ml_collections.ConfigDict(config.model)
+    rng = jax.random.PRNGKey(0)
+    if config.get("task", "dt") == "autoencoder":
+        return jax.eval_shape(lambda r: models.init_autoencoder_variables(model_config, r), rng)
+    model_config.frozen_encoder = False  # the inference variables carry the encoder either way
+    return jax.eval_shape(lambda r: models.init_variables(model_config, r), rng)
 
 
 def require_same_structure(expected: Any, loaded: Any, what: str) -> None:

@@ -63,14 +63,16 @@ class EpisodeRef:
         return f"{digest}_{self.name}"
 
 
-def parse_stores(stores: str | Sequence[str]) -> list[str]:
-    """`"a,b"` or `["a", "b"]` -> ["a", "b"] (empty entries dropped)."""
-    if isinstance(stores, str):
+def parse_stores(stores: str | os.PathLike | Sequence[str | os.PathLike]) -> list[str]:
+    """`"a,b"`, a path, or `["a", "b"]` -> ["a", "b"] (empty entries dropped)."""
+    if isinstance(stores, os.PathLike):
+        stores = [os.fspath(stores)]
+    elif isinstance(stores, str):
         stores = stores.split(",")
-    return [s.strip() for s in stores if s and s.strip()]
+    return [str(s).strip() for s in stores if s and str(s).strip()]
 
 
-def list_episodes(stores: str | Sequence[str], episode_filter: str = "all",
+def list_episodes(stores: str | os.PathLike | Sequence[str], episode_filter: str = "all",
                   need_images: bool = True) -> list[EpisodeRef]:
     """The finished episodes of one or more stores, in store order then name order.
 
@@ -303,7 +305,11 @@ def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
 
 
 def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:
-    """Sources for config.task: "autoencoder" (frames) or "dt" (sequences)."""
+    """Sources for config.task: "autoencoder" (frames) or "dt" (sequences).
+
+    Sequences have model.context_length steps; whole episodes with data.pad_multiple > 0 have
+    the longest episode's length rounded up to that multiple (at most model.context_length).
+    """
     train_episodes, val_episodes = episode_splits(config)
     if config.task == "autoencoder":
         return Splits(FrameSource(train_episodes), FrameSource(val_episodes),
@@ -317,6 +323,9 @@ def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = No
         train_windows = episode_windows(train_episodes, length, config.data.long_episodes)
         val_windows = episode_windows(val_episodes, length, config.data.long_episodes)
         max_steps = min(max_steps, length)
+        multiple = config.data.pad_multiple
+        if multiple > 0:  # pad to the longest episode (rounded up), not the whole context
+            length = min(length, -(-max_steps // multiple) * multiple)
     elif config.data.window == "sliding":
         train_windows = sliding_windows(train_episodes, length)
         val_windows = tiled_windows(val_episodes, length)

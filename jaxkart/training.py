@@ -6,9 +6,9 @@ One loop trains both tasks of config.task:
                  BCE-with-logits (drift, brake) for the predicted actions, masked.
 
 `train_step(state, batch, task)` and `eval_step(state, batch, task)` are module-level pure
-functions, jitted once per `Task` (a static, identity-hashed bundle of model, optimizer and
-loss settings). Batches are split over the devices of a 1-D mesh on their leading axis; the
-state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`, so a resumed run
+functions, jitted once per `Task` (a static bundle of model, optimizer and loss settings,
+compared by the config it came from). Batches are split over a 1-D device mesh on their
+leading axis; the state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`, so a resumed run
 draws the same dropout masks as an uninterrupted one.
 """
 
@@ -204,7 +204,7 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array],
                            batch_stats=batch_stats, opt_state=opt_state, rng=state.rng)
     if task.replicated is not None:
         new_state = jax.lax.with_sharding_constraint(new_state, task.replicated)
-    metrics = {"loss": loss, **means, "grad_norm": optax.global_norm(grads),
+    metrics = {"loss": loss, **means, "grad_norm": optax.tree.norm(grads),
                "learning_rate": task.learning_rate(state.step)}
     return new_state, metrics
 
@@ -275,7 +275,8 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
         batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
     key = json.dumps({
         "task": config.task, "model": checkpoints.config_to_dict(config.model),
-        "optim": checkpoints.config_to_dict(config.optim), "steps": config.train.steps,
+        "optim": checkpoints.config_to_dict(config.optim),
+        "steps": config.train.steps if config.optim.schedule == "cosine" else None,
         "loss_weights": weights,
         "devices": None if mesh is None else [d.id for d in mesh.devices.flat]}, sort_keys=True)
     return Task(key=key, kind=config.task, model=model, optimizer=tx, learning_rate=schedule,
@@ -286,9 +287,13 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
 def init_variables(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     """Freshly initialised {"params", "batch_stats"} of config.task's model."""
     if config.task == "autoencoder":
-        images = jnp.zeros((1, *config.model.image_shape), jnp.uint8)
-        return dict(models.AutoEncoder(config.model).init(rng, images, train=False))
+        return dict(models.init_autoencoder_variables(config.model, rng))
     return dict(models.init_variables(config.model, rng))
+
+
+def _fresh_encoder(model_config, rng: jax.Array) -> dict:
+    """A randomly initialised encoder's {"params", "batch_stats"} (an AutoEncoder's half)."""
+    return _encoder_variables(models.init_autoencoder_variables(model_config, rng), "init")
 
 
 def _encoder_variables(variables: Mapping, source: str) -> dict:
@@ -302,18 +307,19 @@ def _without_encoder(variables: Mapping) -> dict:
     return {k: {n: v for n, v in tree.items() if n != "encoder"} for k, tree in variables.items()}
 
 
-def initial_variables(config: ml_collections.ConfigDict,
-                      rng: jax.Array) -> tuple[dict, dict | None]:
+def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
+                      load_init: bool = True) -> tuple[dict, dict | None]:
     """(trained variables, frozen encoder variables or None) at step 0.
 
     Fresh, then overwritten by config.init_from (all variables of a DT's best checkpoint) and
     config.init_encoder_from (the encoder of an AE's or DT's best checkpoint). With
-    model.frozen_encoder the encoder is not trained and is returned apart.
+    model.frozen_encoder the encoder is not trained and is returned apart. load_init=False
+    skips both (the structure is the same).
     """
     variables = init_variables(config, rng)
     frozen = config.task == "dt" and config.model.frozen_encoder
     encoder = None
-    if config.init_from:
+    if config.init_from and load_init:
         _, loaded = checkpoints.load_for_inference(config.init_from, "best")
         loaded = {k: loaded.get(k, {}) for k in ("params", "batch_stats")}
         if frozen and "encoder" in loaded["params"]:
@@ -322,12 +328,11 @@ def initial_variables(config: ml_collections.ConfigDict,
         checkpoints.require_same_structure(
             variables, loaded, f"the best checkpoint of init_from={config.init_from}")
         variables = loaded
-    if config.init_encoder_from:
+    if config.init_encoder_from and load_init:
         _, loaded = checkpoints.load_for_inference(config.init_encoder_from, "best")
         loaded_encoder = _encoder_variables(loaded, config.init_encoder_from)
         expected = (_encoder_variables(variables, "the model") if not frozen else
-                    dict(models.Encoder(config.model).init(
-                        rng, jnp.zeros((1, *config.model.image_shape), jnp.uint8), train=False)))
+                    jax.eval_shape(functools.partial(_fresh_encoder, config.model), rng))
         checkpoints.require_same_structure(
             expected, loaded_encoder,
             f"the encoder of init_encoder_from={config.init_encoder_from}")
@@ -337,17 +342,17 @@ def initial_variables(config: ml_collections.ConfigDict,
             variables = {k: {**variables[k], "encoder": loaded_encoder[k]}
                          for k in ("params", "batch_stats")}
     if frozen and encoder is None:
-        logging.warning("frozen encoder without init_encoder_from: using a random encoder")
-        encoder = dict(models.Encoder(config.model).init(
-            rng, jnp.zeros((1, *config.model.image_shape), jnp.uint8), train=False))
+        if load_init:
+            logging.warning("frozen encoder without init_encoder_from: using a random encoder")
+        encoder = _fresh_encoder(config.model, rng)
     return variables, encoder
 
 
-def create_train_state(config: ml_collections.ConfigDict,
-                       task: Task) -> tuple[TrainState, dict | None]:
-    """(state at step 0, frozen encoder variables or None)."""
+def create_train_state(config: ml_collections.ConfigDict, task: Task,
+                       load_init: bool = True) -> tuple[TrainState, dict | None]:
+    """(state at step 0, frozen encoder variables or None); see `initial_variables`."""
     params_rng, dropout_rng = jax.random.split(jax.random.PRNGKey(config.seed))
-    variables, encoder = initial_variables(config, params_rng)
+    variables, encoder = initial_variables(config, params_rng, load_init)
     params = variables["params"]
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params,
                        batch_stats=variables.get("batch_stats", {}),
@@ -480,13 +485,33 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     validate_config(config)
     resume = checkpoints.check_workdir(workdir, config)
 
-    # --- devices, data, model: all checked before the workdir is written --------------------
+    # --- devices, model, data: all checked before the workdir is written -------------------
     mesh = make_mesh(config.num_devices)
     put = batch_putter(mesh)
     task = make_task(config, mesh)
-    state, encoder = create_train_state(config, task)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    restoring = resume and checkpoints.has_checkpoint(workdir)
+    if restoring:  # only the structure: the values come from the checkpoint
+        state, encoder = jax.eval_shape(functools.partial(
+            create_train_state, config, task, load_init=False))
+    else:
+        state, encoder = create_train_state(config, task)
     splits = input_pipeline.create_splits(config)
     checkpoints.init_workdir(workdir, config)
+
+    # --- resume ----------------------------------------------------------------------------
+    ckpt = checkpoints.Checkpoints(workdir, config.train.keep_checkpoints)
+    best_val_loss, val_metrics, data_state = ckpt.best_val_loss(), {}, None
+    if restoring:
+        restored, data_state, progress = ckpt.restore(checkpoints.abstract_like(
+            _checkpoint_tree(state, encoder), replicated))
+        state, encoder = TrainState(**restored["state"]), restored["encoder"]
+        best_val_loss = min(best_val_loss, progress.get("best_val_loss", math.inf))
+        logging.info("resumed from step %d of %s", int(state.step), workdir)
+    else:
+        state = jax.device_put(state, replicated)
+
+    # --- data --------------------------------------------------------------------------------
     if encoder is not None:  # the same splits, reading cached embeddings instead of images
         cache_dir = str(workdir / "embeddings") if config.embedding_cache == "disk" else None
         embeddings = compute_embeddings(splits.train_episodes + splits.val_episodes, encoder,
@@ -496,22 +521,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     logging.info("%d training / %d validation episodes, %d / %d examples",
                  len(splits.train_episodes), len(splits.val_episodes),
                  len(splits.train), len(splits.val))
-
-    replicated = NamedSharding(mesh, PartitionSpec())
-    state = jax.device_put(state, replicated)
-    ckpt = checkpoints.Checkpoints(workdir, config.train.keep_checkpoints)
     train_iter = input_pipeline.train_iterator(config, splits.train)
-    writer = metrics_lib.MetricsWriter(workdir / metrics_lib.METRICS_FILE)
-    best_val_loss, val_metrics = ckpt.best_val_loss(), {}
-
-    # --- resume ----------------------------------------------------------------------------
-    if resume and ckpt.latest_step() is not None:
-        restored, data_state, progress = ckpt.restore(checkpoints.abstract_like(
-            _checkpoint_tree(state, encoder)))
-        state, encoder = TrainState(**restored["state"]), restored["encoder"]
+    if data_state is not None:
         train_iter.set_state(data_state)
-        best_val_loss = min(best_val_loss, progress.get("best_val_loss", math.inf))
-        logging.info("resumed from step %d of %s", int(state.step), workdir)
+    writer = metrics_lib.MetricsWriter(workdir / metrics_lib.METRICS_FILE)
     start_step = int(state.step)
     writer.truncate_after(start_step)
 
@@ -583,8 +596,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             bar.close()
         if hasattr(train_iter, "close"):
             train_iter.close()
-    if writer.path.exists():
-        metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
     return {**val_metrics, "step": step}
 
 

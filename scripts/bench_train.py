@@ -1,0 +1,101 @@
+"""Train-step throughput of the paper's model (configs/full.py sizes), encoder trained and frozen.
+
+    python scripts/bench_train.py                       # batch 1 x 600 steps, both modes
+    python scripts/bench_train.py --time 1024 --repeats 5 --modes frozen
+
+Whole-episode context: one batch of `batch` random episodes of `time` steps (all real, no
+padding), fed to the real jitted `training.train_step` on all local devices. Prints, per mode,
+the compile time and the median over `repeats` timed steps (after 2 warmup steps) as steps/s and
+timesteps/s (batch * time / step time), and one JSON line per mode at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from configs import full  # noqa: E402
+from jaxkart import training  # noqa: E402
+
+
+def random_batch(config, batch: int, time_steps: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    b, t = batch, time_steps
+    out = {
+        "velocity": rng.normal(0, 10, (b, t, 3)).astype(np.float32),
+        "rotation": rng.normal(0, 1, (b, t, 4)).astype(np.float32),
+        "actions": rng.uniform(0, 1, (b, t, 4)).astype(np.float32),
+        "returns_to_go": np.linspace(300, 0, t, dtype=np.float32)[None].repeat(b, 0),
+        "timesteps": np.arange(t, dtype=np.int32)[None].repeat(b, 0),
+        "mask": np.ones((b, t), bool),
+    }
+    if config.model.frozen_encoder:
+        out["image_embeddings"] = rng.normal(
+            size=(b, t, config.model.image_embed_dim)).astype(np.float32)
+    else:
+        out["images"] = rng.integers(0, 256, (b, t, *config.model.image_shape), dtype=np.uint8)
+    return out
+
+
+def bench(frozen: bool, batch: int, time_steps: int, repeats: int) -> dict:
+    config = full.get_config()
+    config.model.frozen_encoder = frozen
+    config.model.context_length = time_steps
+    config.data.batch_size = batch
+    mesh = training.make_mesh(0)
+    task = training.make_task(config, mesh)
+    state, _ = training.create_train_state(config, task)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    device_batch = training.batch_putter(mesh)(random_batch(config, batch, time_steps))
+
+    start = time.perf_counter()
+    compiled = training.train_step.lower(state, device_batch, task).compile()
+    compile_s = time.perf_counter() - start
+    times = []
+    for i in range(2 + repeats):
+        start = time.perf_counter()
+        state, metrics = training.train_step(state, device_batch, task)
+        jax.block_until_ready((state, metrics))
+        if i >= 2:
+            times.append(time.perf_counter() - start)
+    del compiled
+    median = statistics.median(times)
+    return {"encoder": "frozen (cached embeddings)" if frozen else "trained end to end",
+            "batch": batch, "time": time_steps, "devices": len(mesh.devices.flat),
+            "device": str(jax.devices()[0].device_kind), "compile_s": round(compile_s, 2),
+            "step_s_median": round(median, 4), "step_s_all": [round(t, 4) for t in times],
+            "steps_per_s": round(1 / median, 3),
+            "timesteps_per_s": round(batch * time_steps / median, 1),
+            "loss": float(metrics["loss"])}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=1, help="episodes per step")
+    parser.add_argument("--time", type=int, default=600, help="steps per episode (context)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed steps per mode")
+    parser.add_argument("--modes", default="trained,frozen", help="trained, frozen or both")
+    args = parser.parse_args()
+    results = []
+    for mode in args.modes.split(","):
+        result = bench(mode == "frozen", args.batch, args.time, args.repeats)
+        print(f"{result['encoder']:>28}: {result['timesteps_per_s']:>9.1f} timesteps/s "
+              f"({result['step_s_median'] * 1e3:.1f} ms/step median of {args.repeats}, "
+              f"compile {result['compile_s']:.1f} s, {result['devices']} x {result['device']})",
+              flush=True)
+        results.append(result)
+    for result in results:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

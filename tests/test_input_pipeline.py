@@ -1,0 +1,257 @@
+"""The input pipeline against plain Python loops: windows, padding, returns-to-go, batching,
+determinism by seed, worker processes and checkpointable iterator state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import write_synthetic_store
+
+from configs import default
+from jaxkart import episode_store, input_pipeline
+
+SMALL_IMAGES = (12, 16, 3)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """5 episodes of 9-14 steps with small images."""
+    return write_synthetic_store(tmp_path_factory.mktemp("pipeline") / "store", num_episodes=5,
+                                 min_steps=9, max_steps=14, image_shape=SMALL_IMAGES, seed=1)
+
+
+@pytest.fixture(scope="module")
+def episodes(store):
+    return input_pipeline.list_episodes(store)
+
+
+def expected_sequence(episode: episode_store.Episode, start: int, stop: int, length: int,
+                      pad_side: str) -> dict[str, np.ndarray]:
+    """What a padded example must hold, built step by step."""
+    out = {
+        "images": np.zeros((length, *SMALL_IMAGES), np.uint8),
+        "velocity": np.zeros((length, 3), np.float32),
+        "rotation": np.zeros((length, 4), np.float32),
+        "actions": np.zeros((length, 4), np.float32),
+        "returns_to_go": np.zeros(length, np.float32),
+        "timesteps": np.zeros(length, np.int32),
+        "mask": np.zeros(length, bool),
+    }
+    rewards = [float(r) for r in episode.rewards]
+    offset = 0 if pad_side == "right" else length - (stop - start)
+    for i, t in enumerate(range(start, stop)):
+        slot = offset + i
+        out["images"][slot] = episode.images[t]
+        out["velocity"][slot] = episode.velocity[t]
+        out["rotation"][slot] = episode.rotation[t]
+        out["actions"][slot] = episode.actions[t]
+        rtg = 0.0
+        for r in rewards[t:]:  # suffix sum, including step t
+            rtg += r
+        out["returns_to_go"][slot] = rtg
+        out["timesteps"][slot] = t
+        out["mask"][slot] = True
+    return out
+
+
+def assert_example_equal(example, expected):
+    assert set(example) == set(expected)
+    for key in expected:
+        assert example[key].shape == expected[key].shape, key
+        assert example[key].dtype == expected[key].dtype, key
+        if key == "returns_to_go":
+            np.testing.assert_allclose(example[key], expected[key], rtol=1e-5, atol=1e-3)
+        else:
+            np.testing.assert_array_equal(example[key], expected[key], err_msg=key)
+
+
+def test_split_is_fixed_by_seed_disjoint_and_80_20():
+    refs = [input_pipeline.EpisodeRef("s", f"episode_{i:05d}", 10) for i in range(20)]
+    train, val = input_pipeline.split_episodes(refs, 0.2, seed=0)
+    assert len(val) == 4 and len(train) == 16
+    assert {e.name for e in train} | {e.name for e in val} == {e.name for e in refs}
+    assert not {e.name for e in train} & {e.name for e in val}
+    assert input_pipeline.split_episodes(refs, 0.2, seed=0) == (train, val)
+    assert input_pipeline.split_episodes(refs, 0.2, seed=1)[1] != val
+    _, tiny_val = input_pipeline.split_episodes(refs[:2], 0.2, seed=0)
+    assert len(tiny_val) == 1  # both sides get one
+
+
+@pytest.mark.parametrize("pad_side", ["right", "left"])
+def test_sliding_windows_match_a_plain_loop(store, episodes, pad_side):
+    length = 4
+    windows = input_pipeline.sliding_windows(episodes, length)
+    source = input_pipeline.SequenceSource(episodes, windows, length, pad_side)
+    assert len(source) == sum(e.steps for e in episodes)
+    i = 0
+    for index, ref in enumerate(episodes):
+        episode = episode_store.Episode.open(ref.path)
+        for t in range(len(episode)):  # the window ending at each step
+            start = max(0, t - length + 1)
+            assert windows[i] == (index, start, t + 1)
+            assert_example_equal(source[i], expected_sequence(episode, start, t + 1, length,
+                                                              pad_side))
+            i += 1
+
+
+def test_whole_episodes_padded_and_long_episodes(store, episodes):
+    length = 16
+    windows = input_pipeline.episode_windows(episodes, length)
+    source = input_pipeline.SequenceSource(episodes, windows, length, "right")
+    for i, ref in enumerate(episodes):
+        episode = episode_store.Episode.open(ref.path)
+        assert_example_equal(source[i], expected_sequence(episode, 0, len(episode), length,
+                                                          "right"))
+    short = 10
+    with pytest.raises(input_pipeline.DataError, match="more than the context length"):
+        input_pipeline.episode_windows(episodes, short)
+    kept = input_pipeline.episode_windows(episodes, short, "skip")
+    assert [episodes[i].steps for i, _, _ in kept] == [e.steps for e in episodes
+                                                       if e.steps <= short]
+    truncated = input_pipeline.episode_windows(episodes, short, "truncate")
+    assert [stop for _, _, stop in truncated] == [min(e.steps, short) for e in episodes]
+
+
+def test_tiled_validation_windows_cover_each_step_once(episodes):
+    windows = input_pipeline.tiled_windows(episodes, 4)
+    for index, ref in enumerate(episodes):
+        steps = [t for i, start, stop in windows if i == index for t in range(start, stop)]
+        assert steps == list(range(ref.steps))
+
+
+def test_store_returns_to_go_match_a_plain_loop(store):
+    for episode in episode_store.EpisodeStore(store):
+        total, expected = 0.0, []
+        for r in reversed([float(r) for r in episode.rewards]):
+            total += r
+            expected.append(total)
+        np.testing.assert_allclose(episode.returns_to_go, expected[::-1], rtol=1e-5, atol=1e-3)
+
+
+def _examples_of(batches):
+    """(episode's first velocity value, timesteps) of every real example, to compare contents."""
+    out = []
+    for batch in batches:
+        for b in range(len(batch["mask"])):
+            if batch["mask"][b].any():
+                out.append((batch["velocity"][b][batch["mask"][b]][0, 0].item(),
+                            tuple(batch["timesteps"][b][batch["mask"][b]].tolist())))
+    return out
+
+
+def test_training_batches_stack_examples_and_cover_an_epoch(episodes):
+    length, batch_size = 4, 3
+    source = input_pipeline.SequenceSource(
+        episodes, input_pipeline.sliding_windows(episodes, length), length)
+    batches = list(input_pipeline.train_dataset(source, batch_size=batch_size, seed=0,
+                                                num_epochs=1))
+    assert len(batches) == len(source) // batch_size
+    for batch in batches:
+        assert batch["images"].shape == (batch_size, length, *SMALL_IMAGES)
+        assert batch["mask"].shape == (batch_size, length) and batch["mask"].dtype == bool
+    seen = _examples_of(batches)
+    every = _examples_of([{k: v[None] for k, v in source[i].items()} for i in range(len(source))])
+    assert len(set(seen)) == len(seen) and set(seen) <= set(every)  # an epoch: no repeats
+
+
+def test_shuffle_is_deterministic_for_a_seed(episodes):
+    source = input_pipeline.SequenceSource(episodes, input_pipeline.sliding_windows(episodes, 4), 4)
+
+    def first(seed, n=6):
+        iterator = iter(input_pipeline.train_dataset(source, batch_size=2, seed=seed))
+        return [next(iterator)["timesteps"] for _ in range(n)]
+
+    a, b, c = first(0), first(0), first(1)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_iterator_state_resumes_the_same_stream(episodes):
+    source = input_pipeline.FrameSource(episodes)
+    make = lambda: iter(input_pipeline.train_dataset(  # noqa: E731
+        source, batch_size=4, seed=3, horizontal_flip=True))
+    iterator = make()
+    for _ in range(5):
+        next(iterator)
+    state = iterator.get_state()
+    expected = [next(iterator)["images"] for _ in range(4)]
+    resumed = make()
+    resumed.set_state(state)
+    for want in expected:
+        np.testing.assert_array_equal(next(resumed)["images"], want)
+
+
+def test_workers_give_every_batch_in_the_same_order(episodes):
+    length, batch_size = 4, 2
+    source = input_pipeline.SequenceSource(
+        episodes, input_pipeline.sliding_windows(episodes, length), length)
+    in_process = list(input_pipeline.train_dataset(source, batch_size=batch_size, seed=0,
+                                                   num_epochs=2))
+    iterator = iter(input_pipeline.train_dataset(source, batch_size=batch_size, seed=0,
+                                                 num_epochs=2, num_workers=2))
+    with_workers = list(iterator)
+    iterator.close()
+    assert len(with_workers) == len(in_process) == 2 * (len(source) // batch_size)
+    for a, b in zip(in_process, with_workers, strict=True):
+        np.testing.assert_array_equal(a["timesteps"], b["timesteps"])
+        np.testing.assert_array_equal(a["images"], b["images"])
+
+
+def test_frames_flip_and_padded_eval_batches(episodes):
+    source = input_pipeline.FrameSource(episodes)
+    assert len(source) == sum(e.steps for e in episodes)
+    flip = input_pipeline.HorizontalFlip()
+    rng = np.random.default_rng(0)
+    example = source[0]
+    outcomes = [flip.random_map(dict(example), rng)["images"] for _ in range(20)]
+    flipped = [np.array_equal(o, example["images"][:, ::-1]) for o in outcomes]
+    kept = [np.array_equal(o, example["images"]) for o in outcomes]
+    assert all(f or k for f, k in zip(flipped, kept, strict=True)) and any(flipped) and any(kept)
+
+    batches = list(input_pipeline.eval_batches(source, batch_size=8))
+    assert len(batches) == -(-len(source) // 8)
+    assert all(b["images"].shape == (8, *SMALL_IMAGES) for b in batches)
+    assert sum(int(b["mask"].sum()) for b in batches) == len(source)
+    last = batches[-1]
+    real = len(source) % 8 or 8
+    assert last["mask"][:real].all() and not last["mask"][real:].any()
+    assert not last["images"][real:].any()
+    np.testing.assert_array_equal(batches[0]["images"][3], source[3]["images"])
+
+
+def test_cached_embeddings_replace_images(episodes):
+    table = {ref.key: np.random.default_rng(i).normal(size=(ref.steps, 5)).astype(np.float32)
+             for i, ref in enumerate(episodes)}
+    windows = input_pipeline.episode_windows(episodes, 16)
+    source = input_pipeline.SequenceSource(episodes, windows, 16, "left", embeddings=table)
+    example = source[1]
+    assert "images" not in example and example["image_embeddings"].shape == (16, 5)
+    steps = episodes[1].steps
+    np.testing.assert_array_equal(example["image_embeddings"][16 - steps:], table[episodes[1].key])
+    assert not example["image_embeddings"][:16 - steps].any()
+
+
+def test_create_splits_from_config(store):
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.window = "episode"
+    config.model.context_length = 16
+    splits = input_pipeline.create_splits(config)
+    assert len(splits.train_episodes) == 4 and len(splits.val_episodes) == 1
+    assert len(splits.train) == 4 and splits.train[0]["mask"].shape == (16,)
+    config.data.pad_multiple = 5  # to the longest episode (<= 14 steps), rounded up: 10 or 15
+    longest = max(e.steps for e in splits.train_episodes + splits.val_episodes)
+    padded = input_pipeline.create_splits(config)
+    assert padded.val[0]["mask"].shape == padded.train[0]["mask"].shape == (
+        -(-longest // 5) * 5,) and longest <= 15
+    config.data.pad_multiple = 0
+    config.model.max_timestep = 10
+    with pytest.raises(input_pipeline.DataError, match="max_timestep"):
+        input_pipeline.create_splits(config)
+    config.data.store = str(store) + "-missing"
+    with pytest.raises(input_pipeline.DataError, match="does not exist"):
+        input_pipeline.create_splits(config)
+    config.data.store = str(store)
+    config.data.episode_filter = "nodrift"  # the synthetic episodes all drift
+    with pytest.raises(input_pipeline.DataError, match="no finished episodes"):
+        input_pipeline.create_splits(config)
