@@ -8,8 +8,8 @@ cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 STORE="${JAXKART_STORE:-data/lighthouse_small}"
 RUN="${JAXKART_RUN:-runs/small}"
-AE_STEPS="${JAXKART_AE_STEPS:-300}"
-DT_STEPS="${JAXKART_DT_STEPS:-400}"
+AE_STEPS="${JAXKART_AE_STEPS:-600}"
+DT_STEPS="${JAXKART_DT_STEPS:-2500}"
 RUNS="${JAXKART_EVAL_RUNS:-4}"
 
 echo "== 1/4 collect ($STORE)"
@@ -27,8 +27,8 @@ $PY train.py --config configs/full.py --workdir "$RUN/full" \
   --config.model.frozen_encoder=True --config.data.window=sliding \
   --config.model.context_length=32 --config.data.batch_size=8 \
   --config.optim.learning_rate=3e-4 --config.optim.warmup_steps=40 \
-  --config.train.steps="$DT_STEPS" --config.train.eval_every=100 \
-  --config.train.checkpoint_every=100
+  --config.train.steps="$DT_STEPS" --config.train.eval_every=250 \
+  --config.train.checkpoint_every=250
 
 echo "== 4/4 evaluate ($RUN/eval, $RUNS runs per controller)"
 $PY evaluate.py --controllers "dt_small=dt:$RUN/full,coach,coach_drift,ai" --runs "$RUNS" \
