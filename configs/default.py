@@ -41,6 +41,8 @@ def get_config(arg=None):
     config.data.episode_filter = "all"  # "all", "drift" or "nodrift" episodes (meta["drift"])
     config.data.val_fraction = 0.2  # share of episodes held out for validation (80/20)
     config.data.split_seed = 0  # seed of the episode-level train/validation split
+    config.data.top_fraction = 1.0  # keep only this best fraction of the TRAINING episodes by
+    # return (top-% behaviour cloning; 1: all); validation keeps its episodes
     config.data.shuffle_seed = 0  # seed of the training order (reshuffled every epoch)
     config.data.window = "sliding"  # "episode": whole episodes padded to model.context_length;
     # "sliding": every K = model.context_length step window (the original DT's)

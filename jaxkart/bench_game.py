@@ -70,10 +70,13 @@ def lap_table(seeds, controllers=("coach", "coach_drift", "ai"), difficulty: int
     return table
 
 
-def speed(laps_seed: int = 0, workers: int = 2) -> dict:
-    """Whole-lap frames per second: one rendered env, the parallel collector, no rendering."""
-    one = _in_subprocess(controller="coach", seed=laps_seed, render=True)
-    none = _in_subprocess(controller="coach", seed=laps_seed, render=False)
+def speed(laps_seed: int = 0, workers: int = 2, max_steps: int = 1500) -> dict:
+    """Whole-lap frames per second: one rendered env, the parallel collector, no rendering.
+
+    max_steps < a lap (about 600) cuts every episode short (a quick check, not whole laps).
+    """
+    one = _in_subprocess(controller="coach", seed=laps_seed, render=True, max_steps=max_steps)
+    none = _in_subprocess(controller="coach", seed=laps_seed, render=False, max_steps=max_steps)
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "bench_collect.py"
         config.write_text(
@@ -82,6 +85,7 @@ def speed(laps_seed: int = 0, workers: int = 2) -> dict:
             "    c = collect_small.get_config()\n"
             f"    c.store = {str(Path(tmp) / 'store')!r}\n"
             f"    c.workers = {workers}\n"
+            f"    c.max_steps = {max_steps}\n"
             f"    c.schedule = [dict(controller='coach', drift=False, noise_level=0.0, "
             f"episodes={workers})]\n"
             "    return c\n")

@@ -307,6 +307,10 @@ def expected_variables(config: ml_collections.ConfigDict) -> Any:
     rng = jax.random.PRNGKey(0)
     if config.get("task", "dt") == "autoencoder":
         return jax.eval_shape(lambda r: models.init_autoencoder_variables(model_config, r), rng)
+    if config.get("task", "dt") == "planner":
+        from jaxkart import planner
+
+        return jax.eval_shape(lambda r: planner.init_planner_variables(model_config, r), rng)
     model_config.frozen_encoder = False  # the inference variables carry the encoder either way
     return jax.eval_shape(lambda r: models.init_variables(model_config, r), rng)
 

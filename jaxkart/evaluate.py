@@ -16,11 +16,14 @@ AI-controlled kart ("Expected 0 actions, got 1"), but its race already differs w
 The unperturbed lap (seed base_seed, no perturbation) of each controller is reported apart.
 
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
-"coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), and any number of
-Decision Transformers "[NAME=]dt:<workdir>[@best|@latest]" (rendered; the others run without
-graphics). Each episode runs in a worker process (one game per process); every game AI
-episode runs as the first race of a new process, because the AI's race depends on the races its
-process ran before (the coach's and the DT's do not), so its runs are reproducible.
+"coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest]", and aim-point planners
+"[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
+aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
+planners are rendered; the others run without graphics. Each episode runs in a worker process
+(one game per process); every game AI episode runs as the first race of a new process, because
+the AI's race depends on the races its process ran before (the coach's and the DT's do not), so
+its runs are reproducible.
 
 The output directory holds::
 
@@ -67,8 +70,10 @@ BUILTIN_CONTROLLERS = {
     "coach_drift": "aim-point coach, drift on",
     "ai": "the game's AI",
 }
-CONTROLLER_HELP = ("use coach, coach_drift, ai or [NAME=]dt:<workdir>[@best|@latest] "
-                   "(comma-separated)")
+CONTROLLER_HELP = ("use coach, coach_drift, ai, [NAME=]dt:<workdir>[@best|@latest] or "
+                   "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
+# Controllers loaded from a training workdir: kind -> the kind of the spec.
+WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 STAT_NAMES = ("mean", "median", "std", "max", "min", "range")
 
 
@@ -81,19 +86,20 @@ class EvaluationError(RuntimeError):
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A controller to evaluate. kind: "coach", "coach_drift", "ai" or "dt"."""
+    """A controller to evaluate. kind: "coach", "coach_drift", "ai", "dt" or "planner"."""
 
     name: str  # shown in the tables; also its directory under runs/ (sanitised)
     kind: str
-    workdir: str | None = None  # dt: the training workdir
-    which: str = "best"  # dt: "best" (lowest validation loss) or "latest" checkpoint
-    image_shape: tuple[int, int, int] = IMAGE_SHAPE  # rendered frame size (a DT: its model's)
-    checkpoint_step: int | None = None  # dt: the step of the checkpoint evaluated
+    workdir: str | None = None  # dt, planner: the training workdir
+    which: str = "best"  # dt, planner: "best" (lowest validation loss) or "latest" checkpoint
+    image_shape: tuple[int, int, int] = IMAGE_SHAPE  # rendered frame size (a model's own)
+    checkpoint_step: int | None = None  # dt, planner: the step of the checkpoint evaluated
+    drift: bool = True  # planner: the coach's heuristic may drift (planner_nodrift: never)
 
     @property
     def render(self) -> bool:
-        """Whether its episodes need images (only the DT drives from them)."""
-        return self.kind == "dt"
+        """Whether its episodes need images (the DT and the planner drive from them)."""
+        return self.kind in ("dt", "planner")
 
     @property
     def env_controller(self) -> str:
@@ -118,10 +124,12 @@ class ControllerSpec:
     def describe(self) -> dict:
         """What identifies its runs (evaluation.json): a rerun under one name must match."""
         out = {"kind": self.kind}
-        if self.kind == "dt":
+        if self.kind in ("dt", "planner"):
             out.update(workdir=self.workdir, which=self.which,
                        checkpoint_step=self.checkpoint_step,
                        image_shape=list(self.image_shape))
+        if self.kind == "planner":
+            out["drift"] = self.drift
         return out
 
 
@@ -130,17 +138,20 @@ def safe_name(name: str) -> str:
 
 
 def parse_controller(text: str) -> ControllerSpec:
-    """"coach" | "coach_drift" | "ai" | "[NAME=]dt:<workdir>[@best|@latest]" -> a spec.
+    """"coach" | "coach_drift" | "ai" | "[NAME=]<kind>:<workdir>[@best|@latest]" -> a spec,
+    kind one of dt, planner, planner_nodrift.
 
-    A DT's default name is "dt:<workdir's basename>" (plus "@latest" for the latest checkpoint).
+    The default name is "<kind>:<workdir's basename>" (plus "@latest" for the latest
+    checkpoint).
     """
     text = text.strip()
     if text in BUILTIN_CONTROLLERS:
         return ControllerSpec(name=text, kind=text)
-    name, _, rest = text.partition("=") if "=" in text.split("dt:")[0] else ("", "", text)
-    if not rest.startswith("dt:") or len(rest) <= 3:
+    match = re.fullmatch(rf"(?:([^=]*)=)?({'|'.join(WORKDIR_CONTROLLERS)}):(.*)", text)
+    if not match or not match.group(3):
         raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
-    workdir, which = rest[3:], "best"
+    name, prefix, workdir = match.group(1) or "", match.group(2), match.group(3)
+    which = "best"
     match = re.fullmatch(r"(.*)@(best|latest)", workdir)
     if match:
         workdir, which = match.group(1), match.group(2)
@@ -149,9 +160,11 @@ def parse_controller(text: str) -> ControllerSpec:
     if not workdir:
         raise EvaluationError(f"controller {text!r} names no workdir: {CONTROLLER_HELP}")
     if not name:
-        name = f"dt:{Path(workdir).name or workdir}" + ("@latest" if which == "latest" else "")
-    return ControllerSpec(name=name, kind="dt", workdir=str(Path(workdir).absolute()),
-                          which=which)
+        name = (f"{prefix}:{Path(workdir).name or workdir}"
+                + ("@latest" if which == "latest" else ""))
+    return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
+                          workdir=str(Path(workdir).absolute()), which=which,
+                          drift=prefix != "planner_nodrift")
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
@@ -167,7 +180,7 @@ def parse_controllers(items) -> list[ControllerSpec]:
             raise EvaluationError(
                 f"two controllers are both named {spec.name!r}"
                 + (f" (as {seen[spec.dirname]!r})" if seen[spec.dirname] != spec.name else "")
-                + "; name them: NAME=dt:<workdir>")
+                + "; name them: NAME=<kind>:<workdir>")
         seen[spec.dirname] = spec.name
     return specs
 
@@ -250,6 +263,25 @@ class _DTDriver:
         self.policy.observe(reward)
 
 
+class _PlannerDriver:
+    """The coach's heuristic driving from a trained planner's aim point (jaxkart.planner)."""
+
+    def __init__(self, spec: ControllerSpec):
+        from jaxkart import checkpoints, planner  # lazily: only planner workers need JAX
+
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+        self.planner = planner.make_planner_fn(config, variables, drift=spec.drift)
+
+    def reset(self, seed, target_return):
+        pass
+
+    def act(self, obs, info):
+        return self.planner.act(obs)
+
+    def observe(self, reward):
+        pass
+
+
 def make_driver(spec: ControllerSpec, protocol: Protocol):
     """The object that drives `spec`'s episodes: reset(seed, target_return), act, observe."""
     if spec.kind == "coach":
@@ -260,6 +292,8 @@ def make_driver(spec: ControllerSpec, protocol: Protocol):
         return _GameAIDriver()
     if spec.kind == "dt":
         return _DTDriver(spec, protocol)
+    if spec.kind == "planner":
+        return _PlannerDriver(spec)
     raise EvaluationError(f"unknown controller kind {spec.kind!r}")
 
 
@@ -502,7 +536,7 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
         if old_spec is not None and old_spec != spec.describe():
             raise EvaluationError(
                 f"controller {spec.name!r} was evaluated in {out} as {old_spec}, now it is "
-                f"{spec.describe()}; use another --out, or another name (NAME=dt:<workdir>)")
+                f"{spec.describe()}; use another --out, or another name (NAME=<kind>:<workdir>)")
         record["controllers"][spec.name] = spec.describe()
     return record
 
@@ -574,6 +608,45 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
             f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
     try:
         _check_model_runs(model_config, variables)
+    except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
+                              f"does not fit its model ({first}); {hint}") from None
+    return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
+                   checkpoint_step=_checkpoint_step(Path(spec.workdir), spec.which))
+
+
+def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a planner's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    del protocol  # the planner has no time limit of its own
+    hint = (f"to fix: train one (python train.py --config configs/planner.py --workdir "
+            f"{spec.workdir}), point planner:<workdir> at a planner training workdir"
+            + (" or try @latest" if spec.which == "best" else ""))
+    if not Path(spec.workdir).is_dir():
+        raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
+                              f"{hint}")
+    try:
+        from jaxkart import checkpoints, planner
+    except ImportError as e:
+        raise EvaluationError(f"controller {spec.name!r}: planner controllers need JAX "
+                              f"({e})") from None
+    try:
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+    except checkpoints.CheckpointError as e:
+        raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
+                              ) from None
+    task = config.get("task", "dt")
+    if task != "planner":
+        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
+                              f"model, not an aim-point planner; {hint}")
+    model_config = config.model
+    try:
+        import jax
+
+        images = jax.numpy.zeros((1, *model_config.image_shape), jax.numpy.uint8)
+        jax.eval_shape(lambda v: planner.predict_aim(v, images, config=model_config),
+                       variables)
     except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
         raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
@@ -889,7 +962,8 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
     out = Path(out)
     specs = parse_controllers(controllers)
     check_track(track)
-    specs = [check_dt(s, protocol) if s.kind == "dt" else s for s in specs]
+    checks = {"dt": check_dt, "planner": check_planner}
+    specs = [checks[s.kind](s, protocol) if s.kind in checks else s for s in specs]
     record = check_out_dir(out, protocol, specs)
 
     # --- everything checked: from here on the output directory is written ---------------------

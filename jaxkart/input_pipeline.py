@@ -13,7 +13,8 @@ Two kinds of example:
       timesteps       int32   [L]               step index within the episode
       mask            bool    [L]               True on real steps
 
-- single frames for the autoencoder: `images` uint8 [96, 128, 3] and `mask` bool [].
+- single frames for the autoencoder: `images` uint8 [96, 128, 3] and `mask` bool []; for the
+  aim-point planner also `aim_points` float32 [2] (the exact aim point stored with the frame).
 
 Batches stack examples on a new leading axis. Shapes never change, so a jitted step compiles
 once: training batches drop the remainder of the (infinitely repeated) stream, evaluation
@@ -51,6 +52,7 @@ class EpisodeRef:
     name: str
     steps: int
     drift: bool | None = None
+    episode_return: float | None = None  # meta["return"]: the sum of the episode's rewards
 
     @property
     def path(self) -> Path:
@@ -97,8 +99,10 @@ def list_episodes(stores: str | os.PathLike | Sequence[str], episode_filter: str
                 continue
             if need_images and not episode.has_images:
                 raise DataError(f"episode {episode.path} has no images; training needs them")
+            ret = episode.meta.get("return")
             episodes.append(EpisodeRef(str(store_dir), episode.name, len(episode),
-                                       None if drift is None else bool(drift)))
+                                       None if drift is None else bool(drift),
+                                       None if ret is None else float(ret)))
     if not episodes:
         raise DataError(f"no finished episodes ({episode_filter}) in {','.join(stores)}")
     return episodes
@@ -247,26 +251,50 @@ class SequenceSource(_LazyEpisodes):
 
 
 class FrameSource(_LazyEpisodes):
-    """Random-access source of single frames {images uint8 [H, W, 3], mask bool []}."""
+    """Random-access source of single frames {images uint8 [H, W, 3], mask bool []}.
 
-    def __init__(self, episodes: Sequence[EpisodeRef]):
+    aim_points: also give each frame's `aim_points` float32 [2] (the planner's target).
+    """
+
+    def __init__(self, episodes: Sequence[EpisodeRef], aim_points: bool = False):
         super().__init__(episodes)
         self.frames = frame_index(self.episodes)
+        self.aim_points = bool(aim_points)
+
+    def __getstate__(self):
+        return {"episodes": self.episodes, "aim_points": self.aim_points}
+
+    def __setstate__(self, state):
+        self.__init__(**state)
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         index, t = self.frames[i]
-        return {"images": np.array(self.episode(index).images[t]), "mask": np.array(True)}
+        example = {"images": np.array(self.episode(index).images[t]), "mask": np.array(True)}
+        if self.aim_points:
+            example["aim_points"] = np.array(self.episode(index).array("aim_points")[t],
+                                             np.float32)
+        return example
+
+
+def require_array(episodes: Sequence[EpisodeRef], key: str, why: str) -> None:
+    """Raises DataError naming the first episode whose store holds no array `key`."""
+    for ref in episodes:
+        if key not in episode_store.Episode.open(ref.path).meta.get("arrays", []):
+            raise DataError(f"episode {ref.path} has no {key}; {why}")
 
 
 class HorizontalFlip(grain.transforms.RandomMap):
-    """Mirrors a frame left-right with probability 1/2 (autoencoder augmentation)."""
+    """Mirrors a frame left-right with probability 1/2 (autoencoder and planner augmentation);
+    a frame's aim point, if it has one, is mirrored with it (x changes sign, y stays)."""
 
     def random_map(self, example, rng: np.random.Generator):
         if rng.random() < 0.5:
             example = dict(example, images=np.ascontiguousarray(example["images"][:, ::-1]))
+            if "aim_points" in example:
+                example["aim_points"] = example["aim_points"] * np.array([-1, 1], np.float32)
         return example
 
 
@@ -298,14 +326,39 @@ class Splits:
     val_episodes: list[EpisodeRef]
 
 
+def top_by_return(episodes: Sequence[EpisodeRef], fraction: float) -> list[EpisodeRef]:
+    """The best `fraction` of `episodes` by return (at least one), in their original order.
+
+    Ties are broken by fewer steps, then by name, so the selection is deterministic.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise DataError(f"data.top_fraction must be in (0, 1], not {fraction!r}")
+    if fraction == 1.0:
+        return list(episodes)
+    missing = [e.name for e in episodes if e.episode_return is None]
+    if missing:
+        raise DataError(f"data.top_fraction needs episode returns; {missing[0]} has no "
+                        "meta['return']: recollect it or set data.top_fraction=1")
+    count = max(1, round(len(episodes) * fraction))
+    ranked = sorted(episodes, key=lambda e: (-e.episode_return, e.steps, e.store, e.name))
+    keep = {(e.store, e.name) for e in ranked[:count]}
+    return [e for e in episodes if (e.store, e.name) in keep]
+
+
 def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
-    """The config's episodes (data.store, data.episode_filter) split by data.split_seed."""
+    """The config's episodes (data.store, data.episode_filter) split by data.split_seed.
+
+    With data.top_fraction < 1 only the best training episodes by return are kept (top-% behaviour
+    cloning); the validation split is the same as without it.
+    """
     episodes = list_episodes(config.data.store, config.data.episode_filter)
-    return split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
+    train, val = split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
+    return top_by_return(train, config.data.get("top_fraction", 1.0)), val
 
 
 def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:
-    """Sources for config.task: "autoencoder" (frames) or "dt" (sequences).
+    """Sources for config.task: "autoencoder" (frames), "planner" (frames with their aim
+    points) or "dt" (sequences).
 
     Sequences have model.context_length steps; whole episodes with data.pad_multiple > 0 have
     the longest episode's length rounded up to that multiple (at most model.context_length).
@@ -314,6 +367,11 @@ def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = No
     if config.task == "autoencoder":
         return Splits(FrameSource(train_episodes), FrameSource(val_episodes),
                       train_episodes, val_episodes)
+    if config.task == "planner":
+        require_array(train_episodes + val_episodes, "aim_points",
+                      "the planner learns the stored aim points: collect episodes with collect.py")
+        return Splits(FrameSource(train_episodes, aim_points=True),
+                      FrameSource(val_episodes, aim_points=True), train_episodes, val_episodes)
     length = config.model.context_length
     max_steps = max(e.steps for e in train_episodes + val_episodes)
     if config.data.window == "episode":
@@ -378,6 +436,7 @@ def train_iterator(config, source) -> grain.DatasetIterator:
     """The config's infinite training iterator (checkpointable: get_state / set_state)."""
     return iter(train_dataset(
         source, batch_size=config.data.batch_size, seed=config.data.shuffle_seed,
-        horizontal_flip=config.task == "autoencoder" and config.data.horizontal_flip,
+        horizontal_flip=(config.task in ("autoencoder", "planner")
+                         and config.data.horizontal_flip),
         num_workers=config.data.num_workers,
         prefetch_buffer_size=config.data.prefetch_buffer_size))

@@ -54,6 +54,8 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.context_length = 2000  # steps per sequence: a K window, or >= the longest episode
     # (whole-episode context; the policy then decodes exactly with a kv cache)
     c.rtg_scale = 1.0  # returns-to-go are divided by this before embedding
+    c.condition_on_return = True  # False: behaviour cloning (every return-to-go input is zero;
+    # same network and parameters, the return token carries no information)
     c.predict = ("steer", "acceleration", "drift")  # predicted actions; the others are fixed
     c.fixed_actions = {"steer": 0.0, "acceleration": 1.0, "drift": 0.0, "brake": 0.0}  # unpredicted
     c.fixed_action_inputs = True  # feed fixed_actions (not the data's) for unpredicted actions'
@@ -387,6 +389,8 @@ class DecisionTransformer(nn.Module):
         return self.timestep_embed(jnp.clip(timesteps, 0, self.config.max_timestep - 1))
 
     def _rtg_tokens(self, returns_to_go, timesteps):
+        if not self.config.get("condition_on_return", True):  # behaviour cloning: R_t carries
+            returns_to_go = jnp.zeros_like(returns_to_go)  # nothing, the network is unchanged
         rtg = (returns_to_go / self.config.rtg_scale)[..., None].astype(jnp.float32)
         return self.rtg_embed(rtg) + self._time(timesteps)
 

@@ -1,7 +1,9 @@
 """Training: train state, losses, the jitted train/validation steps, and the loop.
 
-One loop trains both tasks of config.task:
+One loop trains the tasks of config.task:
   "autoencoder": frames -> AutoEncoder -> MSE against the frame (encoder pretraining);
+  "planner":     frames -> Planner -> MSE against the stored aim points (the aim-point baseline,
+                 jaxkart.planner);
   "dt":          sequences -> DecisionTransformer -> MSE (steer, acceleration) and
                  BCE-with-logits (drift, brake) for the predicted actions, masked.
 
@@ -36,9 +38,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxkart import checkpoints, input_pipeline, models
 from jaxkart import metrics as metrics_lib
+from jaxkart import planner as planner_lib
 
 ACTION_NAMES = models.ACTION_NAMES
-TASKS = ("dt", "autoencoder")
+TASKS = ("dt", "autoencoder", "planner")
 
 
 class ConfigError(ValueError):
@@ -68,8 +71,8 @@ class Task:
     """
 
     key: str  # what the rest is built from; the only field compared
-    kind: str  # "dt" or "autoencoder"
-    model: nn.Module  # DecisionTransformer or AutoEncoder
+    kind: str  # "dt", "autoencoder" or "planner"
+    model: nn.Module  # DecisionTransformer, AutoEncoder or Planner
     optimizer: optax.GradientTransformation
     learning_rate: Callable[[jax.Array], jax.Array]  # the schedule (for logging)
     loss_weights: tuple[tuple[str, float], ...]  # (name, weight) of each loss term
@@ -160,9 +163,24 @@ def autoencoder_loss_sums(reconstruction: jax.Array, batch: Mapping[str, jax.Arr
             jnp.sum(mask.astype(jnp.float32)))
 
 
+def planner_loss_sums(aim: jax.Array, batch: Mapping[str, jax.Array]
+                      ) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Masked sum over frames of each frame's squared aim-point error (mean of x and y), and
+    the frame count.
+
+    aim [N, 2] predicted; batch["aim_points"] float32 [N, 2], batch["mask"] [N].
+    """
+    per_frame = jnp.mean(jnp.square(aim - batch["aim_points"].astype(jnp.float32)), axis=-1)
+    mask = batch["mask"].astype(bool)
+    return ({"aim": jnp.sum(jnp.where(mask, per_frame, 0.0))},
+            jnp.sum(mask.astype(jnp.float32)))
+
+
 def _loss_sums(task: Task, outputs, batch):
     if task.kind == "autoencoder":
         return autoencoder_loss_sums(outputs, batch, task.grayscale)
+    if task.kind == "planner":
+        return planner_loss_sums(outputs, batch)
     return dt_loss_sums(outputs, batch, [name for name, _ in task.loss_weights])
 
 
@@ -175,7 +193,7 @@ def _total(task: Task, sums: Mapping[str, jax.Array], count: jax.Array):
 
 
 def _model_inputs(task: Task, batch):
-    return batch["images"] if task.kind == "autoencoder" else batch
+    return batch["images"] if task.kind in ("autoencoder", "planner") else batch
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,6 +283,9 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
     if config.task == "autoencoder":
         model = models.AutoEncoder(model_config)
         weights = (("reconstruction", 1.0),)
+    elif config.task == "planner":
+        model = planner_lib.Planner(model_config)
+        weights = (("aim", 1.0),)
     else:
         model = models.DecisionTransformer(model_config)
         weights = tuple((name, float(config.loss.weights[name])) for name in ACTION_NAMES
@@ -288,6 +309,8 @@ def init_variables(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     """Freshly initialised {"params", "batch_stats"} of config.task's model."""
     if config.task == "autoencoder":
         return dict(models.init_autoencoder_variables(config.model, rng))
+    if config.task == "planner":
+        return dict(planner_lib.init_planner_variables(config.model, rng))
     return dict(models.init_variables(config.model, rng))
 
 
@@ -311,8 +334,9 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
                       load_init: bool = True) -> tuple[dict, dict | None]:
     """(trained variables, frozen encoder variables or None) at step 0.
 
-    Fresh, then overwritten by config.init_from (all variables of a DT's best checkpoint) and
-    config.init_encoder_from (the encoder of an AE's or DT's best checkpoint). With
+    Fresh, then overwritten by config.init_from (all variables of a best checkpoint of the same
+    task) and config.init_encoder_from (the encoder of an AE's, DT's or planner's best
+    checkpoint). With
     model.frozen_encoder the encoder is not trained and is returned apart. load_init=False
     skips both (the structure is the same).
     """
@@ -446,10 +470,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for name in predict:
         if name not in config.loss.weights:
             raise ConfigError(f"loss.weights has no weight for predicted action {name!r}")
-    if config.task == "autoencoder" and config.model.frozen_encoder:
-        raise ConfigError("the autoencoder trains the encoder: model.frozen_encoder must be False")
+    if config.task in ("autoencoder", "planner") and config.model.frozen_encoder:
+        raise ConfigError(f"the {config.task} trains the encoder: model.frozen_encoder must be "
+                          f"False")
     if config.task == "autoencoder" and (config.init_from or config.init_encoder_from):
-        raise ConfigError("init_from / init_encoder_from apply to task=dt only")
+        raise ConfigError("init_from / init_encoder_from apply to task=dt or planner only")
     if config.init_from and config.init_encoder_from:
         raise ConfigError("set init_from (all variables) or init_encoder_from, not both")
     if config.embedding_cache not in ("memory", "disk"):

@@ -12,7 +12,8 @@ def write_synthetic_store(store_dir, num_episodes=6, min_steps=20, max_steps=40,
                           image_shape=(96, 128, 3), seed=0):
     """Writes `num_episodes` small random episodes in the real store format; returns the path.
 
-    Rewards are -1 per step plus random progress, so returns-to-go look like the game's.
+    Rewards are -1 per step plus random progress, so returns-to-go look like the game's. Aim
+    points are a function of the image (`synthetic_aim_points`), so a planner can learn them.
     """
     rng = np.random.default_rng(seed)
     for i in range(num_episodes):
@@ -24,18 +25,32 @@ def write_synthetic_store(store_dir, num_episodes=6, min_steps=20, max_steps=40,
             rng.integers(0, 2, steps),            # brake
         ], axis=1).astype(np.float32)
         rewards = (-1.0 + rng.uniform(0, 2.5, steps)).astype(np.float32)
+        images = rng.integers(0, 256, (steps, *image_shape), dtype=np.uint8)
         arrays = dict(
-            images=rng.integers(0, 256, (steps, *image_shape), dtype=np.uint8),
+            images=images,
             velocity=rng.normal(0, 10, (steps, 3)).astype(np.float32),
             rotation=rng.normal(0, 1, (steps, 4)).astype(np.float32),
             actions=actions,
             rewards=rewards,
+            aim_points=synthetic_aim_points(images),
         )
         meta = dict(controller="synthetic", drift=True, noise_level=0.0, seed=i,
                     track="synthetic", laps=1, finished=True, rescues=0,
                     **{"return": float(rewards.astype(np.float64).sum())})
         episode_store.write_episode(store_dir, episode_store.episode_name(i), arrays, meta)
     return store_dir
+
+
+def synthetic_aim_points(images):
+    """float32 [T, 2] in (-1, 1) from uint8 images [T, H, W, 3]: x from the right half's
+    brightness minus the left half's (so a mirrored frame has -x), y from the top's minus the
+    bottom's, each scaled by its spread over the episode. Draws no random numbers."""
+    x = images.astype(np.float64).mean(axis=-1)
+    half_h, half_w = x.shape[1] // 2, x.shape[2] // 2
+    dx = x[:, :, half_w:].mean(axis=(1, 2)) - x[:, :, :half_w].mean(axis=(1, 2))
+    dy = x[:, :half_h].mean(axis=(1, 2)) - x[:, half_h:].mean(axis=(1, 2))
+    return np.tanh(np.stack([dx / (dx.std() + 1e-6), dy / (dy.std() + 1e-6)], -1)
+                   ).astype(np.float32)
 
 
 @pytest.fixture

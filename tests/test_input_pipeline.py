@@ -255,3 +255,23 @@ def test_create_splits_from_config(store):
     config.data.episode_filter = "nodrift"  # the synthetic episodes all drift
     with pytest.raises(input_pipeline.DataError, match="no finished episodes"):
         input_pipeline.create_splits(config)
+
+
+def test_top_fraction_keeps_the_best_training_episodes_by_return(store):
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.val_fraction = 0.2
+    all_train, all_val = input_pipeline.episode_splits(config)
+    by_return = sorted(all_train, key=lambda e: -e.episode_return)
+    config.data.top_fraction = 0.5
+    train, val = input_pipeline.episode_splits(config)
+    assert val == all_val  # validation is not filtered
+    assert len(train) == 2 and {e.name for e in train} == {e.name for e in by_return[:2]}
+    assert min(e.episode_return for e in train) >= max(e.episode_return for e in by_return[2:])
+    store_returns = {e.name: e.meta["return"] for e in episode_store.EpisodeStore(store)}
+    assert all(e.episode_return == store_returns[e.name] for e in train)
+    config.data.top_fraction = 0.01  # at least one
+    assert len(input_pipeline.episode_splits(config)[0]) == 1
+    config.data.top_fraction = 0.0
+    with pytest.raises(input_pipeline.DataError, match="top_fraction"):
+        input_pipeline.episode_splits(config)

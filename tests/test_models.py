@@ -232,6 +232,26 @@ def test_unpredicted_action_inputs_are_fixed(tiny):
         np.testing.assert_array_equal(base[name], changed[name])
 
 
+def test_behaviour_cloning_ignores_returns_to_go(tiny):
+    """condition_on_return=False: same parameters, outputs independent of returns-to-go."""
+    cfg, model, variables, predict = tiny
+    batch = random_batch(cfg, 2, 8)
+    other = dict(batch, returns_to_go=batch["returns_to_go"] * 3.0 + 40.0)
+    base, changed = to_np(predict(variables, batch)), to_np(predict(variables, other))
+    assert not np.allclose(base["steer"], changed["steer"])  # the DT is return-conditioned
+    bc_cfg = tiny_config(condition_on_return=False)
+    bc_model = models.DecisionTransformer(bc_cfg)
+    assert jax.tree_util.tree_structure(models.init_variables(bc_cfg, jax.random.key(0))) == (
+        jax.tree_util.tree_structure(variables))
+    bc_base = to_np(bc_model.apply(variables, batch, train=False))
+    bc_changed = to_np(bc_model.apply(variables, other, train=False))
+    zero = to_np(predict(variables, dict(batch, returns_to_go=np.zeros_like(
+        batch["returns_to_go"]))))
+    for name in bc_base:
+        np.testing.assert_array_equal(bc_base[name], bc_changed[name])
+        np.testing.assert_allclose(bc_base[name], zero[name], rtol=1e-6, atol=1e-6)
+
+
 # -- padding ---------------------------------------------------------------------------------
 
 def padded_batch(cfg, seed=0):
