@@ -2,6 +2,7 @@
 
     python collect.py --config configs/collect_small.py [--config.workers=2 ...]
     python collect.py --validate data/lighthouse_small
+    python collect.py --repair_rewards data/lighthouse_paper   # stores collected before the cap
 """
 
 import sys
@@ -15,6 +16,9 @@ from jaxkart.game import GameSetupError
 _CONFIG = config_flags.DEFINE_config_file(
     "config", "configs/collect_small.py", "Collection config file (get_config()).")
 _VALIDATE = flags.DEFINE_string("validate", None, "Validate this store and exit.")
+_REPAIR = flags.DEFINE_string(
+    "repair_rewards", None, "Cap the progress in this store's rewards at laps x track length "
+    "(episodes collected before that fix) and exit.")
 
 
 def main(argv):
@@ -22,6 +26,8 @@ def main(argv):
         sys.exit(f"error: unexpected arguments {argv[1:]}; see --help")
     if _VALIDATE.value:
         sys.exit(collect_lib.print_validation(_VALIDATE.value))
+    if _REPAIR.value:
+        sys.exit(collect_lib.repair_rewards(_REPAIR.value))
     try:
         collect_lib.collect(_CONFIG.value)
     except (ValueError, GameSetupError) as e:

@@ -33,8 +33,9 @@ def get_config(arg=None):
     config.num_devices = 0  # data-parallel devices (batch split over them): 0 = all local ones
     config.init_from = ""  # a DT workdir whose best checkpoint initialises every variable
     config.init_encoder_from = ""  # an AE (or DT) workdir whose best checkpoint gives the encoder
-    config.embedding_cache = "memory"  # frozen encoder's cached embeddings: "memory" or "disk"
-    # (disk: <workdir>/embeddings/*.npy, reused by a resumed run)
+    config.embedding_cache = "memory"  # frozen encoder's cached embeddings: "memory", "disk"
+    # (<workdir>/embeddings/*.npy, reused by a resumed run) or a directory shared by runs
+    # (<dir>/<encoder fingerprint>/*.npy: runs with the same frozen encoder compute them once)
 
     config.data = ml_collections.ConfigDict()
     config.data.store = ""  # episode store directory; several: comma-separated

@@ -37,11 +37,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from jaxkart.policy import with_policy_xla_flags
+
 PARTS = ("train", "torch", "flops", "policy", "game")
-# XLA CPU flags of the policy process: a single-threaded runtime. One action is a few hundred
-# tiny ops, for which Eigen's thread pool costs more than it saves (the policy shares the
-# machine with the game).
-POLICY_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+# The policy part runs with POLICY_XLA_FLAGS, as evaluate.py's workers do (single-threaded).
 
 
 # -- settings --------------------------------------------------------------------------------
@@ -304,7 +303,7 @@ def run_part(name: str, s: dict) -> dict:
     """Runs one part in a fresh Python process; returns its result (or raises)."""
     env = dict(os.environ)
     if name == "policy":
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + POLICY_XLA_FLAGS).strip()
+        env["XLA_FLAGS"] = with_policy_xla_flags(env.get("XLA_FLAGS"))
     root = Path(__file__).resolve().parent.parent
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
     with tempfile.TemporaryDirectory() as tmp:

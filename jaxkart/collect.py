@@ -277,3 +277,55 @@ def print_validation(store_dir: str) -> int:
         missing = expected - len(report["valid"]) - len(report["corrupt"])
         print(f"  schedule: {expected} episodes, {max(missing, 0)} not collected yet")
     return 1 if report["corrupt"] or report["partial"] else 0
+
+
+def track_length(track: str) -> float:
+    """The length in metres of one lap of `track`, from the game (in a fresh process)."""
+    import subprocess
+
+    code = ("from jaxkart.env import SuperTuxKartEnv; import sys; "
+            "env = SuperTuxKartEnv(track=sys.argv[1], render=False); env.reset(seed=0); "
+            "print('LENGTH', env._track_info.length); env.close()")
+    proc = subprocess.run([sys.executable, "-c", code, track], capture_output=True, text=True,
+                          check=False)
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("LENGTH ")]
+    if proc.returncode != 0 or not lines:
+        raise ValueError(f"could not read the length of track {track!r}: "
+                         f"{(proc.stderr.strip().splitlines() or ['no output'])[-1]}")
+    return float(lines[-1].split()[1])
+
+
+def repair_rewards(store_dir: str) -> int:
+    """Caps the stored progress at laps x track length (episodes collected before that fix).
+
+    Rewrites rewards, returns-to-go, meta "return" and "distance" of the episodes whose progress
+    went past the finish, marks every episode meta["progress_cap"]; idempotent and resumable.
+    Returns the exit code.
+    """
+    try:
+        store = episode_store.EpisodeStore(store_dir)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    lengths, changed = {}, []
+    for episode in store:
+        meta = episode.meta
+        if "progress_cap" in meta:
+            continue
+        track, laps = meta.get("track"), int(meta.get("laps", 1))
+        if track not in lengths:
+            lengths[track] = track_length(track)
+        limit = laps * lengths[track]
+        rewards = np.asarray(episode.rewards)
+        capped = episode_store.cap_progress(rewards, limit)
+        new_return = float(capped.astype(np.float64).sum())
+        if not np.array_equal(capped, rewards):
+            changed.append(f"{episode.name}: return {meta.get('return', float('nan')):.1f} -> "
+                           f"{new_return:.1f}")
+        episode_store.rewrite_rewards(episode.path, capped, {
+            "progress_cap": limit, "return": new_return,
+            "distance": min(float(meta.get("distance", limit)), limit)})
+    print(f"{store_dir}: progress capped at laps x track length; {len(changed)} episodes changed")
+    for line in changed:
+        print(f"  {line}")
+    return 0

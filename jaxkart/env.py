@@ -176,6 +176,9 @@ class SuperTuxKartEnv(gym.Env):
         if self._moving_since is None and self._can_move():
             self._moving_since = self._steps
         progress = max(float(kart.overall_distance), 0.0) if kart.finished_laps >= 0 else 0.0
+        # At the finish the game sometimes reports one lap more (a jump of ~880 m on lighthouse
+        # in 1 of 150 collected laps) or a little over the length: progress ends at the finish.
+        progress = min(progress, self.laps * self._track_info.length)
         reward = -1.0
         if progress > self._best_progress:
             reward += progress - self._best_progress

@@ -65,6 +65,44 @@ def returns_to_go(rewards: np.ndarray) -> np.ndarray:
     return np.cumsum(rewards[::-1])[::-1].astype(np.float32)
 
 
+def cap_progress(rewards: np.ndarray, limit: float) -> np.ndarray:
+    """Rewards (-1 per step + new best progress) recomputed with the progress capped at `limit`.
+
+    The cumulative progress is sum(rewards + 1) up to each step; a reward is -1 plus the step's
+    increase of min(progress, limit). Returns float32 [T] (unchanged where under the cap).
+    """
+    rewards = np.asarray(rewards, np.float64)
+    progress = np.minimum(np.cumsum(rewards + 1.0), float(limit))
+    return (np.diff(progress, prepend=0.0) - 1.0).astype(np.float32)
+
+
+def rewrite_rewards(episode_dir: str | os.PathLike, rewards: np.ndarray,
+                    meta_updates: Mapping) -> None:
+    """Replaces a finished episode's rewards, returns-to-go and meta, each file atomically.
+
+    Every file is written next to its target and renamed over it, so a kill leaves each file
+    either old or new; rerunning the same repair finishes it.
+    """
+    episode_dir = Path(episode_dir)
+    rewards = np.asarray(rewards, np.float32)
+    old = np.load(episode_dir / "rewards.npy", allow_pickle=False)
+    if old.shape != rewards.shape:
+        raise ValueError(f"{episode_dir}: {len(rewards)} rewards for {len(old)} steps")
+    for key, value in (("rewards", rewards), ("returns_to_go", returns_to_go(rewards))):
+        tmp = episode_dir / f"{TMP_PREFIX}{key}.npy"
+        _save_npy_durably(tmp, value)
+        os.replace(tmp, episode_dir / f"{key}.npy")
+    meta = json.loads((episode_dir / META_FILE).read_text())
+    meta.update(meta_updates)
+    tmp = episode_dir / f"{TMP_PREFIX}{META_FILE}"
+    with open(tmp, "w") as f:
+        json.dump(meta, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, episode_dir / META_FILE)
+    _fsync_dir(episode_dir)
+
+
 def write_episode(store_dir: str | os.PathLike, name: str, arrays: Mapping[str, np.ndarray],
                   meta: Mapping) -> Path:
     """Writes one episode atomically and returns its directory.

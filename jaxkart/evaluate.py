@@ -868,6 +868,11 @@ def _run_jobs(jobs: list[EpisodeJob], protocol: Protocol, workers: int, bar) -> 
     # not apply.
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     context = mp.get_context("spawn")
+    # Workers run the policy single-threaded next to their game (spawned children read XLA_FLAGS
+    # when they start JAX).
+    from jaxkart.policy import with_policy_xla_flags
+
+    os.environ["XLA_FLAGS"] = with_policy_xla_flags(os.environ.get("XLA_FLAGS"))
     progress = context.Queue()
     groups: dict[tuple, list[EpisodeJob]] = {}
     for job in jobs:

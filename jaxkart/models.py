@@ -22,12 +22,15 @@ whole episode as context nothing is evicted, so it is exact: it equals `__call__
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+
+from jaxkart import conv as conv_lib
 
 ACTION_NAMES = ("steer", "acceleration", "drift", "brake")  # order of `actions` [..., 4]
 # Logits of masked attention pairs: finite, so a query with no valid key gives no NaN, and
@@ -61,6 +64,8 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.fixed_action_inputs = True  # feed fixed_actions (not the data's) for unpredicted actions'
     # inputs to the action token, as the policy does at evaluation
     c.frozen_encoder = False  # the DT takes precomputed `image_embeddings` [B, T, 128]
+    c.conv_impl = "fast"  # encoder/decoder convolutions (jaxkart.conv): "fast" (matmul kernel
+    # gradients: same parameters and results up to float rounding, much faster on CPU) or "xla"
     return c
 
 
@@ -81,6 +86,11 @@ def _batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
+def _conv_impl(config) -> str:
+    # A config saved before `conv_impl` existed gets the default (parameters are the same).
+    return config.get("conv_impl", "fast")
+
+
 class ResidualBlock(nn.Module):
     """Three 3x3 conv+BN+ReLU (stride 2 on the middle one) plus a 1x1 stride-2 conv+BN shortcut.
 
@@ -89,10 +99,12 @@ class ResidualBlock(nn.Module):
 
     features: int
     transpose: bool = False  # the decoder's mirror: stride-2 transposed convs upsample 2x
+    conv_impl: str = "fast"  # jaxkart.conv implementation (the parameters are the same)
 
     @nn.compact
     def __call__(self, x, *, train: bool, mask=None):
-        conv = nn.ConvTranspose if self.transpose else nn.Conv
+        conv = functools.partial(conv_lib.ConvTranspose2D if self.transpose else conv_lib.Conv2D,
+                                 impl=self.conv_impl)
         y = x
         for i, stride in enumerate((1, 2, 1)):
             y = conv(self.features, (3, 3), strides=(stride, stride), padding="SAME",
@@ -123,11 +135,13 @@ class Encoder(nn.Module):
                              f"stem_channels {cfg.stem_channels}")
         bn_mask = None if mask is None else mask[:, None, None, None]
         x = to_model_input(images, cfg.grayscale) - 0.5
-        x = nn.Conv(cfg.stem_channels, (7, 7), strides=(4, 4), padding=((3, 3), (3, 3)),
-                    use_bias=False, name="stem_conv")(x)
+        impl = _conv_impl(cfg)
+        x = conv_lib.Conv2D(cfg.stem_channels, (7, 7), strides=(4, 4), padding=((3, 3), (3, 3)),
+                            use_bias=False, impl=impl, name="stem_conv")(x)
         x = nn.relu(_batch_norm(train, name="stem_bn")(x, mask=bn_mask))
         for i, features in enumerate(cfg.encoder_channels[1:]):
-            x = ResidualBlock(features, name=f"block{i}")(x, train=train, mask=bn_mask)
+            x = ResidualBlock(features, conv_impl=impl, name=f"block{i}")(x, train=train,
+                                                                           mask=bn_mask)
         x = x.reshape(x.shape[0], -1)
         return nn.relu(nn.Dense(cfg.image_embed_dim, name="dense")(x))
 
@@ -157,9 +171,10 @@ class Decoder(nn.Module):
         h, w, c = encoder_output_shape(cfg)
         x = nn.relu(nn.Dense(h * w * c, name="dense")(embeddings)).reshape(-1, h, w, c)
         for i, features in enumerate(reversed(cfg.encoder_channels[:-1])):
-            x = ResidualBlock(features, transpose=True, name=f"block{i}")(x, train=train)
-        x = nn.ConvTranspose(1 if cfg.grayscale else 3, (7, 7), strides=(4, 4), padding="SAME",
-                             name="head_conv")(x)
+            x = ResidualBlock(features, transpose=True, conv_impl=_conv_impl(cfg),
+                              name=f"block{i}")(x, train=train)
+        x = conv_lib.ConvTranspose2D(1 if cfg.grayscale else 3, (7, 7), strides=(4, 4),
+                                     padding="SAME", impl=_conv_impl(cfg), name="head_conv")(x)
         x = x[:, : cfg.image_shape[0], : cfg.image_shape[1]]
         return nn.sigmoid(x)
 
@@ -246,7 +261,10 @@ class Attention(nn.Module):
         logits = jnp.einsum(f"bqhd,{k_spec}->bhqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
         logits = jnp.where(allowed, logits, _MASKED_LOGIT)
         weights = self.attn_dropout(jax.nn.softmax(logits, axis=-1), deterministic=not train)
-        return self.out(jnp.einsum(f"bhqk,{v_spec}->bqhd", weights, v))
+        # Contract into [B, heads, Lq, hd] and transpose the small result: asking einsum for
+        # [B, Lq, heads, hd] directly made XLA CPU's dot ~13x slower over a 6001-slot cache.
+        out = jnp.einsum(f"bhqk,{v_spec}->bhqd", weights, v)
+        return self.out(jnp.transpose(out, (0, 2, 1, 3)))
 
 
 class TransformerBlock(nn.Module):

@@ -477,8 +477,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ConfigError("init_from / init_encoder_from apply to task=dt or planner only")
     if config.init_from and config.init_encoder_from:
         raise ConfigError("set init_from (all variables) or init_encoder_from, not both")
-    if config.embedding_cache not in ("memory", "disk"):
-        raise ConfigError(f"embedding_cache must be memory or disk, not {config.embedding_cache!r}")
+    if not config.embedding_cache:
+        raise ConfigError("embedding_cache must be memory, disk or a directory, not empty")
     for field in ("steps", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
         if int(config.train[field]) <= 0:
             raise ConfigError(f"train.{field} must be positive, not {config.train[field]}")
@@ -538,9 +538,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # --- data --------------------------------------------------------------------------------
     if encoder is not None:  # the same splits, reading cached embeddings instead of images
-        cache_dir = str(workdir / "embeddings") if config.embedding_cache == "disk" else None
-        embeddings = compute_embeddings(splits.train_episodes + splits.val_episodes, encoder,
-                                        config.model, cache_dir=cache_dir,
+        episodes = splits.train_episodes + splits.val_episodes
+        if config.embedding_cache == "memory":
+            cache_dir = None
+        elif config.embedding_cache == "disk":
+            cache_dir = str(workdir / "embeddings")
+        else:  # a directory shared by runs: one subdirectory per encoder
+            cache_dir = str(Path(config.embedding_cache) / _fingerprint(encoder)[:16])
+        embeddings = compute_embeddings(episodes, encoder, config.model, cache_dir=cache_dir,
                                         progress=config.train.progress_bar)
         splits = input_pipeline.create_splits(config, embeddings)
     logging.info("%d training / %d validation episodes, %d / %d examples",

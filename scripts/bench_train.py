@@ -2,11 +2,14 @@
 
     python scripts/bench_train.py                       # batch 1 x 600 steps, both modes
     python scripts/bench_train.py --time 1024 --repeats 5 --modes frozen
+    python scripts/bench_train.py --modes trained --conv-impl xla,fast   # compare convolutions
 
 Whole-episode context: one batch of `batch` random episodes of `time` steps (all real, no
 padding), fed to the real jitted `training.train_step` on all local devices. Prints, per mode,
 the compile time and the median over `repeats` timed steps (after 2 warmup steps) as steps/s and
-timesteps/s (batch * time / step time), and one JSON line per mode at the end.
+timesteps/s (batch * time / step time), and one JSON line per mode at the end. With several
+`--conv-impl`s, each gets its own compiled step and the timed steps alternate between them, so
+that a busy machine slows them alike.
 """
 
 from __future__ import annotations
@@ -46,10 +49,13 @@ def random_batch(config, batch: int, time_steps: int, seed: int = 0) -> dict:
     return out
 
 
-def bench(frozen: bool, batch: int, time_steps: int, repeats: int) -> dict:
+def _setup(frozen: bool, batch: int, time_steps: int, conv_impl: str | None):
+    """(step function, compile seconds, device count, device kind) for one configuration."""
     config = full.get_config()
     config.model.frozen_encoder = frozen
     config.model.context_length = time_steps
+    if conv_impl:
+        config.model.conv_impl = conv_impl
     config.data.batch_size = batch
     mesh = training.make_mesh(0)
     task = training.make_task(config, mesh)
@@ -60,22 +66,42 @@ def bench(frozen: bool, batch: int, time_steps: int, repeats: int) -> dict:
     start = time.perf_counter()
     compiled = training.train_step.lower(state, device_batch, task).compile()
     compile_s = time.perf_counter() - start
-    times = []
-    for i in range(2 + repeats):
-        start = time.perf_counter()
-        state, metrics = training.train_step(state, device_batch, task)
-        jax.block_until_ready((state, metrics))
-        if i >= 2:
-            times.append(time.perf_counter() - start)
     del compiled
-    median = statistics.median(times)
-    return {"encoder": "frozen (cached embeddings)" if frozen else "trained end to end",
-            "batch": batch, "time": time_steps, "devices": len(mesh.devices.flat),
-            "device": str(jax.devices()[0].device_kind), "compile_s": round(compile_s, 2),
-            "step_s_median": round(median, 4), "step_s_all": [round(t, 4) for t in times],
-            "steps_per_s": round(1 / median, 3),
+    holder = {"state": state}
+
+    def step() -> tuple[float, dict]:
+        start = time.perf_counter()
+        holder["state"], metrics = training.train_step(holder["state"], device_batch, task)
+        jax.block_until_ready((holder["state"], metrics))
+        return time.perf_counter() - start, metrics
+
+    return step, compile_s, len(mesh.devices.flat), str(jax.devices()[0].device_kind)
+
+
+def bench(frozen: bool, batch: int, time_steps: int, repeats: int,
+          conv_impls: tuple[str | None, ...] = (None,)) -> list[dict]:
+    """One result per conv implementation; with several, their timed steps alternate."""
+    setups = [_setup(frozen, batch, time_steps, impl) for impl in conv_impls]
+    times = [[] for _ in setups]
+    metrics = [None] * len(setups)
+    for i in range(2 + repeats):
+        for k, (step, *_) in enumerate(setups):
+            elapsed, metrics[k] = step()
+            if i >= 2:
+                times[k].append(elapsed)
+    results = []
+    for impl, (_, compile_s, devices, device), ts, m in zip(conv_impls, setups, times, metrics,
+                                                            strict=True):
+        median = statistics.median(ts)
+        results.append({
+            "encoder": "frozen (cached embeddings)" if frozen else "trained end to end",
+            "conv_impl": impl or full.get_config().model.conv_impl,
+            "batch": batch, "time": time_steps, "devices": devices, "device": device,
+            "compile_s": round(compile_s, 2), "step_s_median": round(median, 4),
+            "step_s_all": [round(t, 4) for t in ts], "steps_per_s": round(1 / median, 3),
             "timesteps_per_s": round(batch * time_steps / median, 1),
-            "loss": float(metrics["loss"])}
+            "loss": float(m["loss"])})
+    return results
 
 
 def main():
@@ -84,15 +110,22 @@ def main():
     parser.add_argument("--time", type=int, default=600, help="steps per episode (context)")
     parser.add_argument("--repeats", type=int, default=5, help="timed steps per mode")
     parser.add_argument("--modes", default="trained,frozen", help="trained, frozen or both")
+    parser.add_argument("--conv-impl", default="",
+                        help="model.conv_impl, or a comma list (e.g. xla,fast) to compare: their "
+                             "timed steps alternate; default: the config's")
     args = parser.parse_args()
+    impls = tuple(args.conv_impl.split(",")) if args.conv_impl else (None,)
     results = []
     for mode in args.modes.split(","):
-        result = bench(mode == "frozen", args.batch, args.time, args.repeats)
-        print(f"{result['encoder']:>28}: {result['timesteps_per_s']:>9.1f} timesteps/s "
-              f"({result['step_s_median'] * 1e3:.1f} ms/step median of {args.repeats}, "
-              f"compile {result['compile_s']:.1f} s, {result['devices']} x {result['device']})",
-              flush=True)
-        results.append(result)
+        # The frozen encoder runs no convolution in the train step: one impl is enough.
+        for result in bench(mode == "frozen", args.batch, args.time, args.repeats,
+                            impls[:1] if mode == "frozen" else impls):
+            print(f"{result['encoder']:>28} [{result['conv_impl']}]: "
+                  f"{result['timesteps_per_s']:>9.1f} timesteps/s "
+                  f"({result['step_s_median'] * 1e3:.1f} ms/step median of {args.repeats}, "
+                  f"compile {result['compile_s']:.1f} s, {result['devices']} x "
+                  f"{result['device']})", flush=True)
+            results.append(result)
     for result in results:
         print(json.dumps(result))
 

@@ -27,7 +27,7 @@ fi
 PYTHON="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-.venv/bin/python -m pip install -q -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
-.venv/bin/python -c "import jaxkart, pystk2, jax, flax, optax, orbax.checkpoint, grain" \
+.venv/bin/python -m pip install -q -e ".[dev,torch]" 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -c "import jaxkart, pystk2, jax, flax, optax, orbax.checkpoint, grain, torch, transformers" \
   || { echo "setup: the Python packages did not install; see the pip messages above" >&2; exit 1; }
 echo "setup: done (.venv ready)"

@@ -61,3 +61,37 @@ def test_pickled_arrays_are_rejected(tmp_path):
     np.save(store / name / "velocity.npy", np.array([object()] * 3), allow_pickle=True)
     problems = episode_store.check_episode(store / name)
     assert any("velocity.npy" in p for p in problems)
+
+
+def test_cap_progress_and_repair_are_exact_and_idempotent(tmp_path, monkeypatch):
+    from jaxkart import collect
+
+    rewards = np.array([-1.0, 4.0, 2.0, -1.0, 880.5, 3.0], np.float32)  # progress 0,5,8,8,889.5
+    capped = episode_store.cap_progress(rewards, limit=10.0)
+    np.testing.assert_allclose(capped, [-1.0, 4.0, 2.0, -1.0, 1.0, -1.0])
+    np.testing.assert_array_equal(episode_store.cap_progress(rewards, 1e6), rewards)
+
+    store = tmp_path / "store"
+    base = dict(images=np.zeros((6, 4, 4, 3), np.uint8), velocity=np.zeros((6, 3), np.float32),
+                rotation=np.zeros((6, 4), np.float32), actions=np.zeros((6, 4), np.float32))
+    episode_store.write_episode(store, "episode_00000", dict(base, rewards=rewards),
+                                dict(track="t", laps=1, distance=889.5, finished=True,
+                                     **{"return": float(rewards.sum())}))
+    ok = np.array([-1.0, 1.0, 1.0, 0.0, 0.0, 0.0], np.float32)  # never reaches the cap
+    episode_store.write_episode(store, "episode_00001", dict(base, rewards=ok),
+                                dict(track="t", laps=1, distance=9.0, finished=True,
+                                     **{"return": float(ok.sum())}))
+    monkeypatch.setattr(collect, "track_length", lambda track: 10.0)
+    assert collect.repair_rewards(str(store)) == 0
+    fixed = episode_store.EpisodeStore(store)[0]
+    np.testing.assert_allclose(fixed.rewards, capped)
+    np.testing.assert_allclose(fixed.returns_to_go, episode_store.returns_to_go(capped))
+    assert fixed.meta["return"] == pytest.approx(float(capped.sum()))
+    assert fixed.meta["distance"] == 10.0 and fixed.meta["progress_cap"] == 10.0
+    untouched = episode_store.EpisodeStore(store)[1]
+    np.testing.assert_array_equal(untouched.rewards, ok)
+    assert episode_store.validate_store(store)["corrupt"] == {}
+    monkeypatch.setattr(collect, "track_length", lambda track: 1.0)  # a rerun changes nothing
+    assert collect.repair_rewards(str(store)) == 0
+    np.testing.assert_allclose(episode_store.EpisodeStore(store)[0].rewards, capped)
+    assert collect.repair_rewards(str(tmp_path / "missing")) == 2

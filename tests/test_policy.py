@@ -230,3 +230,12 @@ def test_policy_from_checkpoint(kv_setup, monkeypatch, tmp_path):
     assert calls == [(tmp_path, "latest")] and pol.mode == "kv_cache"
     assert set(pol.act(random_observations(config.model, 1)[0])) == {
         "steer", "acceleration", "drift", "brake"}
+
+
+def test_policy_xla_flags_are_appended_once():
+    from jaxkart.policy import POLICY_XLA_FLAGS, with_policy_xla_flags
+
+    assert with_policy_xla_flags(None) == POLICY_XLA_FLAGS
+    flags = with_policy_xla_flags("--xla_dump_to=/tmp/x")
+    assert flags == f"--xla_dump_to=/tmp/x {POLICY_XLA_FLAGS}"
+    assert with_policy_xla_flags(flags) == flags

@@ -263,6 +263,18 @@ def test_frozen_encoder_trains_on_cached_embeddings(store, tmp_path):
     assert training.train_and_evaluate(config, workdir)["step"] == 2  # done: resumes, no-op
     assert {p: p.stat().st_mtime_ns for p in (workdir / "embeddings").iterdir()} == stamp
 
+    # A directory shared by runs: one subdirectory per encoder, filled once, reused by the next.
+    shared = tmp_path / "shared_embeddings"
+    config.embedding_cache = str(shared)
+    training.train_and_evaluate(config, tmp_path / "shared_a")
+    (subdir,) = shared.iterdir()
+    for ref in episodes:
+        np.testing.assert_array_equal(np.load(subdir / f"{ref.key}.npy"),
+                                      np.load(workdir / "embeddings" / f"{ref.key}.npy"))
+    stamp = {p: p.stat().st_mtime_ns for p in subdir.iterdir()}
+    training.train_and_evaluate(config, tmp_path / "shared_b")
+    assert {p: p.stat().st_mtime_ns for p in subdir.iterdir()} == stamp
+
 
 def losses_of_a_short_run(store, devices):
     """Train losses of 3 steps, then the validation loss, on `devices` devices."""

@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# The paper's experiment on lighthouse, sized for a 2-core CPU. Every stage resumes where it
+# stopped (collection, training and evaluation all do): rerun the same command after a kill.
+#
+#   bash scripts/paper_experiment.sh                 # every stage, in order
+#   bash scripts/paper_experiment.sh full bc eval    # only these stages
+#
+# Stages: collect ae ae_gray planner nodrift drift full bc bc_top eval results
+# Sizes (environment): JAXKART_AE_STEPS (3000), JAXKART_PLANNER_STEPS (1500),
+# JAXKART_DT_STEPS (2000), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# workdirs, results/lighthouse the tables and plots.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=.venv/bin/python
+R="${JAXKART_PAPER_RUNS:-runs/paper}"
+PAPER=data/lighthouse_paper
+NODRIFT=data/lighthouse_nodrift
+AE_STEPS="${JAXKART_AE_STEPS:-3000}"
+PLANNER_STEPS="${JAXKART_PLANNER_STEPS:-1500}"
+DT_STEPS="${JAXKART_DT_STEPS:-2000}"
+RUNS="${JAXKART_EVAL_RUNS:-20}"
+RESULTS=results/lighthouse
+
+# Every Decision Transformer: the autoencoder's encoder frozen (embeddings computed once), K=20
+# step windows (the original DT's), 32 windows per step; best checkpoint by validation loss.
+DT=(--config.model.frozen_encoder=True --config.data.window=sliding
+    --config.model.context_length=20 --config.data.batch_size=32
+    --config.optim.learning_rate=3e-4 --config.optim.warmup_steps=100
+    --config.optim.schedule=cosine --config.optim.end_learning_rate_fraction=0.1
+    --config.train.steps="$DT_STEPS" --config.train.eval_every=250
+    --config.train.checkpoint_every=250 --config.train.max_eval_batches=40
+    --config.train.progress_bar=False --config.embedding_cache="$R/embeddings")
+
+stage_collect() {
+  $PY collect.py --config configs/collect_paper.py
+  $PY collect.py --config configs/collect_nodrift.py
+  # Episodes collected before the progress cap (env.py) get it now; a no-op otherwise.
+  $PY collect.py --repair_rewards "$PAPER"
+  $PY collect.py --repair_rewards "$NODRIFT"
+}
+
+ae() {  # ae WORKDIR [overrides...]
+  local workdir="$1"; shift
+  $PY train.py --config configs/autoencoder.py --workdir "$workdir" --config.data.store="$PAPER" \
+    --config.train.steps="$AE_STEPS" --config.train.eval_every=500 \
+    --config.train.checkpoint_every=250 --config.train.max_eval_batches=50 \
+    --config.train.progress_bar=False "$@"
+}
+stage_ae() { ae "$R/ae_rgb"; }
+stage_ae_gray() { ae "$R/ae_gray" --config.model.grayscale=True; }
+
+stage_planner() {
+  $PY train.py --config configs/planner.py --workdir "$R/planner" --config.data.store="$PAPER" \
+    --config.init_encoder_from="$R/ae_rgb" --config.train.steps="$PLANNER_STEPS" \
+    --config.optim.warmup_steps=100 --config.train.eval_every=250 \
+    --config.train.checkpoint_every=250 --config.train.max_eval_batches=50 \
+    --config.train.progress_bar=False
+}
+
+stage_nodrift() {  # steer only, on the no-drift set
+  $PY train.py --config configs/nodrift.py --workdir "$R/nodrift" --config.data.store="$NODRIFT" \
+    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+}
+stage_drift() {  # NoDrift's best checkpoint trained on all data, steer + drift
+  $PY train.py --config configs/drift.py --workdir "$R/drift" \
+    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}"
+}
+stage_full() {  # steer + acceleration + drift, from the autoencoder, the paper's data
+  $PY train.py --config configs/full.py --workdir "$R/full" --config.data.store="$PAPER" \
+    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+}
+stage_bc() {  # the FullModel's network without return conditioning
+  $PY train.py --config configs/bc.py --workdir "$R/bc" --config.data.store="$PAPER" \
+    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+}
+stage_bc_top() {  # ... on the best 25% of the training episodes by return
+  $PY train.py --config configs/bc.py --workdir "$R/bc_top25" --config.data.store="$PAPER" \
+    --config.init_encoder_from="$R/ae_rgb" --config.data.top_fraction=0.25 "${DT[@]}"
+}
+
+stage_eval() {
+  $PY evaluate.py --runs "$RUNS" --out "$R/eval" --video --controllers \
+"coach,coach_drift,ai,planner=planner:$R/planner,NoDriftModel=dt:$R/nodrift,\
+DriftModel=dt:$R/drift,FullModel=dt:$R/full,BC=dt:$R/bc,BC_top25=dt:$R/bc_top25"
+}
+
+stage_results() {  # the tables, plots and training curves of this run, in results/
+  mkdir -p "$RESULTS"
+  cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
+  for run in ae_rgb ae_gray planner nodrift drift full bc bc_top25; do
+    if [ -f "$R/$run/learning_curves.png" ]; then
+      cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
+      cp "$R/$run/config.json" "$RESULTS/config_$run.json"
+    fi
+  done
+  $PY -m jaxkart.dataset_stats "$PAPER" "$NODRIFT" > "$RESULTS/datasets.md"
+  echo "results: $RESULTS"
+}
+
+STAGES=("$@")
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner nodrift drift full bc bc_top eval results)
+for stage in "${STAGES[@]}"; do
+  if ! declare -F "stage_$stage" >/dev/null; then
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner nodrift drift full bc bc_top eval results)" >&2
+    exit 2
+  fi
+done
+for stage in "${STAGES[@]}"; do
+  echo "== $stage"
+  "stage_$stage"
+done

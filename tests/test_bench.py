@@ -1,0 +1,57 @@
+"""jaxkart.bench: every part runs at a tiny size and the JSON is complete (not the numbers)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jaxkart import bench
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_check_complete_finds_missing_and_bad_fields():
+    assert bench.check_complete({}, ["train"]) == ["part train is missing"]
+    result = {"train": {"trained": {"timesteps_per_s": 10.0, "step_s_median": 0.1,
+                                    "params": 5},
+                        "frozen": {"timesteps_per_s": float("nan"), "step_s_median": 0.1}}}
+    problems = bench.check_complete(result, ["train"])
+    assert "train.frozen.timesteps_per_s = nan is not a positive number" in problems
+    assert "train.frozen.step_s_median" not in " ".join(problems)
+    policy = {"policy": {"kv_cache": {"10": {"median_ms": 1.0, "p99_ms": 2.0}},
+                         "window": {"K": 4}, "naive": {"10": {"median_ms": 0.0, "p99_ms": 1.0}}}}
+    problems = bench.check_complete(policy, ["policy"])
+    assert problems == ["policy.window has no steps", "policy.naive.10 has no latencies"]
+
+
+def test_bad_arguments_fail_with_one_line(tmp_path):
+    for args, message in ((["--parts", "train,nope"], "unknown part"),
+                          (["--repeats", "0"], "--repeats must be >= 1"),
+                          (["--out", str(tmp_path)], "is a directory")):
+        proc = subprocess.run([sys.executable, "-m", "jaxkart.bench", *args], cwd=ROOT,
+                              capture_output=True, text=True, check=False)
+        assert proc.returncode == 2, proc.stderr
+        assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.game
+def test_short_mode_runs_every_part_and_writes_complete_json(tmp_path):
+    out = tmp_path / "bench.json"
+    out.write_text("{}")  # an earlier result is kept, not overwritten
+    proc = subprocess.run([sys.executable, "-m", "jaxkart.bench", "--short", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, check=False, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert json.loads((tmp_path / "bench.json.previous").read_text()) == {}
+    assert bench.check_complete(result) == []
+    assert set(bench.PARTS) <= set(result)
+    assert result["torch"]["trained"]["framework"] == "pytorch"
+    assert result["policy"]["xla_flags"].endswith(bench.POLICY_XLA_FLAGS)
+    for mode in ("trained", "frozen"):
+        assert result["derived"]["jax_over_torch"][mode] > 0
+    assert "| train step |" in proc.stdout and "| game over whole laps |" in proc.stdout
