@@ -259,6 +259,9 @@ class _DTDriver:
     def act(self, obs, info):
         return self.policy.act(obs)
 
+    def override(self, action):
+        self.policy.override_action(action)
+
     def observe(self, reward):
         self.policy.observe(reward)
 
@@ -312,7 +315,7 @@ def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | Non
 
     steer_perturbation: steer values [n] applied (with acceleration 1) from the first step at
     which the kart can move, instead of the driver's actions; the driver still sees every
-    observation and reward (a DT's context keeps its own actions for those steps). None: none.
+    observation and reward, and a DT's context holds the applied actions. None: none.
     frames: a list to append every observation's image to (a video). progress(steps): called
     every 50 steps.
     """
@@ -334,6 +337,8 @@ def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | Non
             action = {"steer": float(pending.pop(0)), "acceleration": 1.0, "drift": 0,
                       "brake": 0}
             perturbed += 1
+            if hasattr(driver, "override"):  # a DT's context holds the steering applied
+                driver.override(action)
         obs, reward, terminated, truncated, info = env.step(action)
         driver.observe(reward)
         if frames is not None:

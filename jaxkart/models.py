@@ -292,6 +292,17 @@ class TransformerBlock(nn.Module):
         x = x + self.resid_dropout(y, deterministic=not train)
         return self._mlp(x, train)
 
+    def last_query(self, x, allowed, index: int):
+        """Eval-mode block output at token `index` only (keys/values from all of x [B, L, D]).
+
+        Equals `__call__(x, allowed, train=False)[:, index:index + 1]` for less compute: the
+        last block of a K-window policy step needs only the newest state token's output.
+        """
+        q, k, v = self.attention.project(self.ln_attn(x))
+        y = self.attention.attend(q[:, index:index + 1], k, v, allowed[:, :, index:index + 1],
+                                  train=False)
+        return self._mlp(x[:, index:index + 1] + y, False)
+
     def decode(self, x, cache, start, allowed):
         """Eval-mode block over new tokens x [B, n, D] written at cache slots start..start+n-1.
 
@@ -423,10 +434,11 @@ class DecisionTransformer(nn.Module):
 
     # -- training forward --------------------------------------------------------------------
 
-    def predict_from_states(self, states, batch, *, train: bool):
+    def predict_from_states(self, states, batch, *, train: bool, last_only: bool = False):
         """The transformer over state embeddings [B, T, D] and batch's rtg/actions/timesteps/mask.
 
-        Returns the outputs dict of `__call__`, each [B, T].
+        Returns the outputs dict of `__call__`, each [B, T]; with `last_only` (eval mode) only
+        the last step's, each [B, 1], and the last block computes nothing else.
         """
         b, t, d = states.shape
         time = self._time(batch["timesteps"])
@@ -439,6 +451,12 @@ class DecisionTransformer(nn.Module):
         valid = jnp.repeat(batch["mask"].astype(bool), 3, axis=1)  # [B, 3T]
         causal = jnp.tril(jnp.ones((3 * t, 3 * t), bool))
         allowed = causal[None, None] & valid[:, None, None, :]
+        if last_only:
+            if train:
+                raise ValueError("last_only is for eval mode")
+            for block in self.blocks[:-1]:
+                x = block(x, allowed, train=False)
+            return self._outputs(self.blocks[-1].last_query(x, allowed, 3 * t - 2))  # s_{T-1}
         for block in self.blocks:
             x = block(x, allowed, train=train)
         return self._outputs(x.reshape(b, t, 3, d)[:, :, 1])

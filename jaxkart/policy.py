@@ -144,9 +144,9 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
             actions=push(actions, jnp.zeros_like(state["prev_action"])),
             timesteps=push(state["timesteps"], t),
             mask=push(state["mask"], jnp.ones((1,), bool)))
-        all_outputs = model.apply(variables, state["states"], state, train=False,
-                                  method=dt.predict_from_states)
-        outputs = {name: value[:, -1] for name, value in all_outputs.items()}
+        last = model.apply(variables, state["states"], state, train=False, last_only=True,
+                           method=dt.predict_from_states)
+        outputs = {name: value[:, -1] for name, value in last.items()}
     action = outputs_to_action(outputs, model_config)
     state["prev_action"] = action
     return _pack(action, outputs), state
@@ -209,6 +209,18 @@ class Policy:
     def observe(self, reward: float) -> None:
         """Lowers the target by the reward of the last action: rtg_{t+1} = rtg_t - r_t."""
         self.returns_to_go -= float(reward)
+
+    def override_action(self, action: dict) -> None:
+        """Records `action` (an env action dict), not the prediction, as the last step's action.
+
+        For a step whose executed action was not the policy's (e.g. the evaluation's start
+        perturbation): the context then holds what was really done. Call it after `act`.
+        """
+        if self.t == 0:
+            raise RuntimeError("override_action() before the first act()")
+        executed = np.array([[float(action["steer"]), float(action["acceleration"]),
+                              float(action["drift"]), float(action["brake"])]], np.float32)
+        self._state["prev_action"] = jnp.asarray(executed)
 
 
 def make_policy_fn(config, variables, *, target_return: float,

@@ -6,7 +6,7 @@
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
 # Stages: collect ae ae_gray planner nodrift drift full bc bc_top eval results
-# Sizes (environment): JAXKART_AE_STEPS (3000), JAXKART_PLANNER_STEPS (1500),
+# Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_DT_STEPS (2000), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
@@ -15,14 +15,18 @@ PY=.venv/bin/python
 R="${JAXKART_PAPER_RUNS:-runs/paper}"
 PAPER=data/lighthouse_paper
 NODRIFT=data/lighthouse_nodrift
-AE_STEPS="${JAXKART_AE_STEPS:-3000}"
+AE_STEPS="${JAXKART_AE_STEPS:-2000}"
 PLANNER_STEPS="${JAXKART_PLANNER_STEPS:-1500}"
 DT_STEPS="${JAXKART_DT_STEPS:-2000}"
 RUNS="${JAXKART_EVAL_RUNS:-20}"
 RESULTS=results/lighthouse
 
-# Every Decision Transformer: the autoencoder's encoder frozen (embeddings computed once), K=20
-# step windows (the original DT's), 32 windows per step; best checkpoint by validation loss.
+# The image encoder of every Decision Transformer (and BC): the planner's (trained on the exact
+# aim points of the collected frames, from the autoencoder's), frozen. JAXKART_DT_ENCODER=$R/ae_rgb
+# gives the paper's autoencoder encoder instead (frozen, it did not drive: see the README).
+ENCODER="${JAXKART_DT_ENCODER:-$R/planner}"
+# Every Decision Transformer: the encoder frozen (embeddings computed once, shared by the runs),
+# K=20 step windows (the original DT's), 32 windows per step; best checkpoint by validation loss.
 DT=(--config.model.frozen_encoder=True --config.data.window=sliding
     --config.model.context_length=20 --config.data.batch_size=32
     --config.optim.learning_rate=3e-4 --config.optim.warmup_steps=100
@@ -59,7 +63,7 @@ stage_planner() {
 
 stage_nodrift() {  # steer only, on the no-drift set
   $PY train.py --config configs/nodrift.py --workdir "$R/nodrift" --config.data.store="$NODRIFT" \
-    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+    --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
 stage_drift() {  # NoDrift's best checkpoint trained on all data, steer + drift
   $PY train.py --config configs/drift.py --workdir "$R/drift" \
@@ -67,15 +71,15 @@ stage_drift() {  # NoDrift's best checkpoint trained on all data, steer + drift
 }
 stage_full() {  # steer + acceleration + drift, from the autoencoder, the paper's data
   $PY train.py --config configs/full.py --workdir "$R/full" --config.data.store="$PAPER" \
-    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+    --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
 stage_bc() {  # the FullModel's network without return conditioning
   $PY train.py --config configs/bc.py --workdir "$R/bc" --config.data.store="$PAPER" \
-    --config.init_encoder_from="$R/ae_rgb" "${DT[@]}"
+    --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
 stage_bc_top() {  # ... on the best 25% of the training episodes by return
   $PY train.py --config configs/bc.py --workdir "$R/bc_top25" --config.data.store="$PAPER" \
-    --config.init_encoder_from="$R/ae_rgb" --config.data.top_fraction=0.25 "${DT[@]}"
+    --config.init_encoder_from="$ENCODER" --config.data.top_fraction=0.25 "${DT[@]}"
 }
 
 stage_eval() {

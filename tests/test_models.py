@@ -394,3 +394,18 @@ def test_overfits_tiny_dataset(tmp_path):
     eval_out = jax.jit(functools.partial(model.apply, train=False))(
         {"params": params, "batch_stats": stats}, batch)
     assert float(masked_action_loss(eval_out, batch)) < 0.3
+
+
+def test_last_only_equals_the_full_forward_at_the_last_step(tiny):
+    cfg, model, variables, _ = tiny
+    batch = padded_batch(cfg, seed=3)
+    batch["mask"][0] = True  # row 0 real to the end; row 1 left-padded
+    states = model.apply(variables, batch, train=False, method=model.embed_states)
+    full = model.apply(variables, states, batch, train=False, method=model.predict_from_states)
+    last = model.apply(variables, states, batch, train=False, last_only=True,
+                       method=model.predict_from_states)
+    for name in full:
+        assert last[name].shape == (2, 1)
+        np.testing.assert_allclose(np.asarray(last[name])[:, 0], np.asarray(full[name])[:, -1],
+                                   rtol=1e-5, atol=1e-6)
+        assert not np.allclose(np.asarray(full[name])[:, -1], np.asarray(full[name])[:, -2])

@@ -239,3 +239,44 @@ def test_policy_xla_flags_are_appended_once():
     flags = with_policy_xla_flags("--xla_dump_to=/tmp/x")
     assert flags == f"--xla_dump_to=/tmp/x {POLICY_XLA_FLAGS}"
     assert with_policy_xla_flags(flags) == flags
+
+
+@pytest.mark.parametrize("context_length", [64, 6])
+def test_overridden_actions_are_the_context(kv_setup, context_length):
+    """Steps whose executed action was not the policy's (the start perturbation): the context
+    holds the executed action, so later outputs equal the forward pass on those actions."""
+    _, variables, forward = kv_setup
+    config = experiment_config(context_length=context_length)
+    steps = 10
+    pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40)
+    with pytest.raises(RuntimeError, match="before the first act"):
+        pol.override_action({"steer": 0.0, "acceleration": 1.0, "drift": 0, "brake": 0})
+    observations = random_observations(config.model, steps, seed=3)
+    applied, predicted, outputs, rtgs = [], [], [], []
+    for t, obs in enumerate(observations):
+        rtgs.append(pol.returns_to_go)
+        action = pol.act(obs)
+        outputs.append(dict(pol.last_outputs))
+        if 3 <= t < 7:  # perturbed steps: hard steering, full throttle
+            action = {"steer": (-1.0) ** t * 0.9, "acceleration": 1.0, "drift": 0, "brake": 0}
+            pol.override_action(action)
+        applied.append([action[k] for k in models.ACTION_NAMES])
+        predicted.append([outputs[-1]["steer"], 1.0, float(outputs[-1]["drift_logit"] > 0), 0.0])
+        pol.observe(1.0)
+    history = {"images": np.asarray([o["image"] for o in observations], np.uint8),
+               "velocity": np.asarray([o["velocity"] for o in observations], np.float32),
+               "rotation": np.asarray([o["rotation"] for o in observations], np.float32),
+               "actions": np.asarray(applied, np.float32),
+               "returns_to_go": np.asarray(rtgs, np.float32)}
+    t = steps - 1
+    start = max(0, t + 1 - context_length)
+    size = min(context_length, steps)
+    out = jax.tree_util.tree_map(np.asarray, forward(variables, window_batch(
+        history, start, t + 1, size)))
+    index = t - start
+    assert_matches(outputs[t], {k: v[0, index] for k, v in out.items()}, t)
+    own = dict(history, actions=np.asarray(predicted, np.float32))  # what it did before the fix
+    out = jax.tree_util.tree_map(np.asarray, forward(variables, window_batch(
+        own, start, t + 1, size)))
+    gap = max(abs(out[k][0, index] - outputs[t][k]) for k in out)
+    assert gap > 20 * TOLERANCE, gap
