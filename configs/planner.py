@@ -18,6 +18,8 @@ def get_config(arg=None):
     config.data.batch_size = 32  # frames per step (as the autoencoder)
     config.data.horizontal_flip = True  # frame and aim x mirrored together
     config.optim.learning_rate = 1e-3  # as the autoencoder
+    config.loss.planner_steer_speed = 15.0  # also fit the coach's steer tanh(15 aim_x) (15 m/s:
+    # the top speed at difficulty 0); 0: the aim-point MSE alone
     config.optim.warmup_steps = 500  # short warmup
     config.train.steps = 30_000  # ~13 epochs of 72k training frames (120 episodes x 600), batch 32
     config.train.eval_every = 3_000  # validation MSE over max_eval_batches

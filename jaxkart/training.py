@@ -77,6 +77,7 @@ class Task:
     learning_rate: Callable[[jax.Array], jax.Array]  # the schedule (for logging)
     loss_weights: tuple[tuple[str, float], ...]  # (name, weight) of each loss term
     grayscale: bool = False  # autoencoder target in grayscale
+    steer_speed: float = 0.0  # planner: also the loss on tanh(steer_speed * aim_x) if > 0
     replicated: NamedSharding | None = None  # sharding of the state
     batch_sharding: NamedSharding | None = None  # sharding of batches (leading axis)
 
@@ -163,24 +164,32 @@ def autoencoder_loss_sums(reconstruction: jax.Array, batch: Mapping[str, jax.Arr
             jnp.sum(mask.astype(jnp.float32)))
 
 
-def planner_loss_sums(aim: jax.Array, batch: Mapping[str, jax.Array]
+def planner_loss_sums(aim: jax.Array, batch: Mapping[str, jax.Array], steer_speed: float = 0.0
                       ) -> tuple[dict[str, jax.Array], jax.Array]:
-    """Masked sum over frames of each frame's squared aim-point error (mean of x and y), and
-    the frame count.
+    """Masked sums over frames of each frame's squared aim-point error (mean of x and y), and
+    with steer_speed > 0 of the squared error of the coach's steer at that speed,
+    tanh(steer_speed * aim_x); and the frame count.
 
-    aim [N, 2] predicted; batch["aim_points"] float32 [N, 2], batch["mask"] [N].
+    aim [N, 2] predicted; batch["aim_points"] float32 [N, 2], batch["mask"] [N]. The coach
+    steers tanh(|v| aim_x): at 15 m/s an aim error of 0.05 near the centre is a steer error of
+    0.6, which the aim MSE barely sees; the steer term weighs errors as the driving does.
     """
-    per_frame = jnp.mean(jnp.square(aim - batch["aim_points"].astype(jnp.float32)), axis=-1)
+    target = batch["aim_points"].astype(jnp.float32)
+    per_frame = jnp.mean(jnp.square(aim - target), axis=-1)
     mask = batch["mask"].astype(bool)
-    return ({"aim": jnp.sum(jnp.where(mask, per_frame, 0.0))},
-            jnp.sum(mask.astype(jnp.float32)))
+    sums = {"aim": jnp.sum(jnp.where(mask, per_frame, 0.0))}
+    if steer_speed > 0:
+        steer_error = jnp.square(jnp.tanh(steer_speed * aim[:, 0])
+                                 - jnp.tanh(steer_speed * target[:, 0]))
+        sums["steer"] = jnp.sum(jnp.where(mask, steer_error, 0.0))
+    return sums, jnp.sum(mask.astype(jnp.float32))
 
 
 def _loss_sums(task: Task, outputs, batch):
     if task.kind == "autoencoder":
         return autoencoder_loss_sums(outputs, batch, task.grayscale)
     if task.kind == "planner":
-        return planner_loss_sums(outputs, batch)
+        return planner_loss_sums(outputs, batch, task.steer_speed)
     return dt_loss_sums(outputs, batch, [name for name, _ in task.loss_weights])
 
 
@@ -280,12 +289,14 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
     """The static part of the steps for config.task."""
     model_config = ml_collections.FrozenConfigDict(config.model)
     tx, schedule = make_optimizer(config.optim, config.train.steps)
+    steer_speed = 0.0
     if config.task == "autoencoder":
         model = models.AutoEncoder(model_config)
         weights = (("reconstruction", 1.0),)
     elif config.task == "planner":
         model = planner_lib.Planner(model_config)
-        weights = (("aim", 1.0),)
+        steer_speed = float(config.loss.get("planner_steer_speed", 0.0))
+        weights = (("aim", 1.0),) + ((("steer", 1.0),) if steer_speed > 0 else ())
     else:
         model = models.DecisionTransformer(model_config)
         weights = tuple((name, float(config.loss.weights[name])) for name in ACTION_NAMES
@@ -298,10 +309,11 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
         "task": config.task, "model": checkpoints.config_to_dict(config.model),
         "optim": checkpoints.config_to_dict(config.optim),
         "steps": config.train.steps if config.optim.schedule == "cosine" else None,
-        "loss_weights": weights,
+        "loss_weights": weights, "steer_speed": steer_speed,
         "devices": None if mesh is None else [d.id for d in mesh.devices.flat]}, sort_keys=True)
     return Task(key=key, kind=config.task, model=model, optimizer=tx, learning_rate=schedule,
                 loss_weights=weights, grayscale=bool(config.model.grayscale),
+                steer_speed=steer_speed,
                 replicated=replicated, batch_sharding=batch_sharding)
 
 

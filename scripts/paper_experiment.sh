@@ -5,9 +5,10 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner nodrift drift full bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
-# JAXKART_DT_STEPS (2000), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# JAXKART_PLANNER_STEER_STEPS (750),
+# JAXKART_DT_STEPS (800), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,22 +18,23 @@ PAPER=data/lighthouse_paper
 NODRIFT=data/lighthouse_nodrift
 AE_STEPS="${JAXKART_AE_STEPS:-2000}"
 PLANNER_STEPS="${JAXKART_PLANNER_STEPS:-1500}"
-DT_STEPS="${JAXKART_DT_STEPS:-2000}"
+PLANNER_STEER_STEPS="${JAXKART_PLANNER_STEER_STEPS:-750}"
+DT_STEPS="${JAXKART_DT_STEPS:-800}"
 RUNS="${JAXKART_EVAL_RUNS:-20}"
 RESULTS=results/lighthouse
 
-# The image encoder of every Decision Transformer (and BC): the planner's (trained on the exact
-# aim points of the collected frames, from the autoencoder's), frozen. JAXKART_DT_ENCODER=$R/ae_rgb
+# The image encoder of every Decision Transformer (and BC): the steer-weighted planner's (trained
+# on the exact aim points of the collected frames, from the autoencoder's), frozen. JAXKART_DT_ENCODER=$R/ae_rgb
 # gives the paper's autoencoder encoder instead (frozen, it did not drive: see the README).
-ENCODER="${JAXKART_DT_ENCODER:-$R/planner}"
+ENCODER="${JAXKART_DT_ENCODER:-$R/planner_steer}"
 # Every Decision Transformer: the encoder frozen (embeddings computed once, shared by the runs),
 # K=20 step windows (the original DT's), 32 windows per step; best checkpoint by validation loss.
 DT=(--config.model.frozen_encoder=True --config.data.window=sliding
     --config.model.context_length=20 --config.data.batch_size=32
     --config.optim.learning_rate=3e-4 --config.optim.warmup_steps=100
     --config.optim.schedule=cosine --config.optim.end_learning_rate_fraction=0.1
-    --config.train.steps="$DT_STEPS" --config.train.eval_every=250
-    --config.train.checkpoint_every=250 --config.train.max_eval_batches=40
+    --config.train.steps="$DT_STEPS" --config.train.eval_every=200
+    --config.train.checkpoint_every=200 --config.train.max_eval_batches=40
     --config.train.progress_bar=False --config.embedding_cache="$R/embeddings")
 
 stage_collect() {
@@ -53,12 +55,18 @@ ae() {  # ae WORKDIR [overrides...]
 stage_ae() { ae "$R/ae_rgb"; }
 stage_ae_gray() { ae "$R/ae_gray" --config.model.grayscale=True; }
 
-stage_planner() {
-  $PY train.py --config configs/planner.py --workdir "$R/planner" --config.data.store="$PAPER" \
+PLANNER=(--config.data.store="$PAPER" --config.optim.warmup_steps=100
+         --config.train.eval_every=250 --config.train.checkpoint_every=250
+         --config.train.max_eval_batches=50 --config.train.progress_bar=False)
+stage_planner() {  # aim-point MSE only, from the autoencoder's encoder
+  $PY train.py --config configs/planner.py --workdir "$R/planner" "${PLANNER[@]}" \
     --config.init_encoder_from="$R/ae_rgb" --config.train.steps="$PLANNER_STEPS" \
-    --config.optim.warmup_steps=100 --config.train.eval_every=250 \
-    --config.train.checkpoint_every=250 --config.train.max_eval_batches=50 \
-    --config.train.progress_bar=False
+    --config.loss.planner_steer_speed=0
+}
+stage_planner_steer() {  # ... then trained on with the coach's steer at 15 m/s in the loss
+  $PY train.py --config configs/planner.py --workdir "$R/planner_steer" "${PLANNER[@]}" \
+    --config.init_from="$R/planner" --config.train.steps="$PLANNER_STEER_STEPS" \
+    --config.loss.planner_steer_speed=15
 }
 
 stage_nodrift() {  # steer only, on the no-drift set
@@ -84,14 +92,14 @@ stage_bc_top() {  # ... on the best 25% of the training episodes by return
 
 stage_eval() {
   $PY evaluate.py --runs "$RUNS" --out "$R/eval" --video --controllers \
-"coach,coach_drift,ai,planner=planner:$R/planner,NoDriftModel=dt:$R/nodrift,\
+"coach,coach_drift,ai,planner=planner:$R/planner,planner_steer=planner:$R/planner_steer,NoDriftModel=dt:$R/nodrift,\
 DriftModel=dt:$R/drift,FullModel=dt:$R/full,BC=dt:$R/bc,BC_top25=dt:$R/bc_top25"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
   mkdir -p "$RESULTS"
   cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
-  for run in ae_rgb ae_gray planner nodrift drift full bc bc_top25; do
+  for run in ae_rgb ae_gray planner planner_steer nodrift drift full bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -102,10 +110,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner nodrift drift full bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner nodrift drift full bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results)" >&2
     exit 2
   fi
 done

@@ -221,3 +221,18 @@ def test_planner_drives_in_the_game(workdir, tmp_path):
     controllers = json.loads((out / "evaluation.json").read_text())["controllers"]
     assert controllers["tiny"]["drift"] and not controllers["nd"]["drift"]
     assert controllers["tiny"]["kind"] == "planner"
+
+
+def test_planner_steer_loss_weighs_errors_as_the_coach_steers():
+
+
+    aim = jnp.array([[0.05, 0.1], [0.5, 0.0], [0.0, 0.0]])
+    batch = {"aim_points": jnp.array([[0.0, 0.1], [0.55, 0.0], [0.3, 0.3]]),
+             "mask": jnp.array([True, True, False])}
+    sums, count = training.planner_loss_sums(aim, batch, steer_speed=15.0)
+    assert float(count) == 2
+    np.testing.assert_allclose(float(sums["aim"]), (0.05 ** 2 + 0.05 ** 2) / 2, rtol=1e-5)
+    expected = (np.tanh(0.75) - 0.0) ** 2 + (np.tanh(7.5) - np.tanh(8.25)) ** 2
+    np.testing.assert_allclose(float(sums["steer"]), expected, rtol=1e-5)
+    assert float(sums["steer"]) > 100 * float(sums["aim"])  # the same small error near the centre
+    assert "steer" not in training.planner_loss_sums(aim, batch)[0]
