@@ -53,7 +53,7 @@ def settings(short: bool, batch: int | None = None, time_steps: int | None = Non
                  policy_reps=3, naive_reps=2, policy_max_steps=16, window=4, matmul_n=256,
                  game_max_steps=60, collector_workers=2)
     else:
-        s = dict(model="paper", batch=1, time=600, repeats=5, policy_steps=[10, 300, 1000, 1990],
+        s = dict(model="paper", batch=1, time=600, repeats=5, policy_steps=[10, 300, 1000, 1950],
                  policy_reps=50, naive_reps=5, policy_max_steps=2000, window=20, matmul_n=2048,
                  game_max_steps=1500, collector_workers=2)
     for key, value in (("batch", batch), ("time", time_steps), ("repeats", repeats)):

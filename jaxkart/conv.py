@@ -1,26 +1,37 @@
 """2-D convolutions whose gradients are fast on XLA CPU; drop-ins for `nn.Conv`/`nn.ConvTranspose`.
 
-XLA CPU runs a stride-1 NHWC convolution and its input gradient well (through YNNPACK), but
-its kernel gradient badly: it becomes a convolution with the batch as the contracted feature
-dimension, with both operands first transposed to batch-innermost layouts (e.g.
-[C, H, W, N]), and strided convolutions' input gradients and transposed convolutions become
-convolutions over zero-dilated inputs. On the paper's encoder that made the train step ~4x
-slower than with a frozen encoder. `impl="fast"` reduces every convolution to a stride-1 one,
-`_conv_s1`, whose custom gradient computes the kernel gradient as plain matmuls over batch
-chunks (cache-sized, so they stay in cache and reuse one buffer), with no transposes:
+XLA CPU runs an NHWC convolution and a stride-1 conv's input gradient reasonably (through
+YNNPACK or Eigen), but computes a kernel gradient as a convolution that contracts over the
+batch, after transposing both operands to batch-innermost layouts ([C, H, W, N]); a strided
+conv's input gradient and a transposed conv become convolutions over zero-dilated inputs, which
+run on a slow path. `impl="fast"` keeps the forward convolutions and replaces the rest:
 
-  stride 1, k x k          ->  _conv_s1 directly
-  1 x 1, any stride        ->  strided slice + one matmul (its gradient: a matmul and a pad)
-  k x k, stride s > 1      ->  space-to-depth by s, then a ceil(k/s)-sized _conv_s1 over s*s*C
-                               channels (the kernel zero-padded to a multiple of s)
-  transposed, stride s     ->  sub-pixel (phase) decomposition: a _conv_s1 over the
-                               undilated input with s*s*C_out output channels, depth-to-space
+  k x k conv, any stride   forward: lax's conv. Custom gradient (`_conv`):
+                           - kernel: one matmul per tap (dy^T times the shifted, strided window
+                             of x, contracting N*oh*ow), accumulated in a loop over batch chunks
+                             of ~64 KiB so that the windows stay in cache; the 7x7/4 stem goes
+                             through space-to-depth per chunk (4 taps over 48 channels, not 49
+                             over 3). No transposes, no patch matrix.
+                           - input: stride 1, lax's conv with the flipped kernel; strided, by
+                             output phases (`_dilated_conv`): one stride-1 conv per phase with
+                             only the taps that hit nonzeros, then depth-to-space.
+  1 x 1 conv, any stride   strided slice + one matmul (its gradient: a matmul and a pad).
+  transposed conv          by phases of stride-1 `_conv`s over the undilated input; with < 8
+                           output channels (the decoder's 7x7/4 head) as one conv with
+                           s*s*C_out outputs.
 
-Everything is float32 and exact up to summation order (the tests compare with `nn.Conv` and
-`nn.ConvTranspose` at rtol/atol 1e-5). `impl="xla"` is exactly flax's `lax` call.
+Tried and dropped (measured slower): space-to-depth forwards of the strided convs and of the
+stem (YNNPACK runs the resulting 2x2 convs 2-3x slower than the strided ones); im2col by
+strided slices + concatenate + one matmul (the 9x patch matrix costs more in memory traffic
+and page faults than the matmul saves, forward and backward); `conv_general_dilated_patches`
+(itself a convolution, 9-49x the FLOPs); two independent chunk loops or batched chunk matmuls
+to use both cores (XLA runs loop bodies on one thread); larger chunks (256 KiB, 1 MiB:
+slower end to end). float32 throughout: results equal nn.Conv's up to summation order.
+
 Parameters are flax's: "kernel" [kh, kw, C_in, C_out] (C_in, C_out for ConvTranspose too, as
 flax's default transpose_kernel=False) and an optional "bias" [C_out], with flax's default
-initialisers, so checkpoints and initial values are interchangeable with nn.Conv/ConvTranspose.
+initialisers and names, so checkpoints and initial values are interchangeable with
+nn.Conv/nn.ConvTranspose. `impl="xla"` is exactly flax's lax call.
 """
 
 from __future__ import annotations
@@ -36,9 +47,15 @@ from jax import lax
 
 IMPLS = ("xla", "fast")
 _DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
-# Bytes of one batch chunk of the kernel gradient's input (x padded, per chunk); a few chunks
-# fit the 2 MiB L2 per core of the benchmark machine. Measured on the paper's encoder.
-_CHUNK_BYTES = 1 << 20
+# Bytes of x per batch chunk of the kernel gradient (at least one image). Small chunks keep
+# each chunk's windows and matmuls in L1/L2: 64 KiB was the best end to end on the paper's
+# encoder (vs 256 KiB and 1 MiB), its kernel gradients 1.5-3x faster than XLA's.
+_CHUNK_BYTES = 64 << 10
+
+# Output channels below which a transposed conv's phases run as one combined conv (with zero
+# taps) rather than one conv each: measured on the decoder, the 7x7/4 head (3 channels, 16
+# phases) is 2-3x faster combined, its 16..64-channel 3x3/2 and 1x1/2 convs 1.1-3x per phase.
+_NARROW = 8
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
 
@@ -75,7 +92,7 @@ def _lax_conv(x: jax.Array, kernel: jax.Array, strides=(1, 1), pads: Pads = ((0,
                                     dimension_numbers=_DIMENSION_NUMBERS)
 
 
-# -- the stride-1 core with matmul kernel gradients ------------------------------------------
+# -- kernel gradients as matmuls, over batch chunks ------------------------------------------
 
 
 def _chunk_size(n: int, image_bytes: int) -> int:
@@ -100,6 +117,9 @@ def _kernel_grad_chunk(x: jax.Array, dy: jax.Array, kernel_shape, strides, pads:
     """
     kh, kw, cin, cout = kernel_shape
     (sh, sw), (b, oh, ow, _) = strides, dy.shape
+    blocks_h, blocks_w = -(-kh // sh), -(-kw // sw)
+    if kh * kw >= 4 * blocks_h * blocks_w:  # e.g. the 7x7/4 stem: 4 taps over 16x the channels
+        return _kernel_grad_chunk_s2d(x, dy, kernel_shape, strides, pads)
     xp = _pad_hw(x, pads)
     dy2 = dy.reshape(b * oh * ow, cout)
     taps = []
@@ -111,6 +131,27 @@ def _kernel_grad_chunk(x: jax.Array, dy: jax.Array, kernel_shape, strides, pads:
             taps.append(lax.dot_general(window.reshape(b * oh * ow, cin), dy2,
                                         (((0,), (0,)), ((), ()))))
     return jnp.stack(taps).reshape(kernel_shape)
+
+
+def _kernel_grad_chunk_s2d(x: jax.Array, dy: jax.Array, kernel_shape, strides, pads: Pads):
+    """_kernel_grad_chunk of a strided conv through space-to-depth: few taps, many channels.
+
+    The padded chunk becomes [B, oh + bh - 1, ow + bw - 1, sh * sw * C_in] blocks, whose
+    stride-1 kernel gradient ([bh, bw, sh * sw * C_in, C_out]) is the kernel's, zero-padded to
+    whole blocks and reordered.
+    """
+    kh, kw, cin, cout = kernel_shape
+    (sh, sw), (b, oh, ow, _) = strides, dy.shape
+    (pt, _), (pl, _) = pads
+    h, w = x.shape[1:3]
+    bh, bw = -(-kh // sh), -(-kw // sw)
+    hp, wp = (oh + bh - 1) * sh, (ow + bw - 1) * sw  # the padded rows/columns the windows read
+    xp = _pad_hw(x, ((pt, hp - h - pt), (pl, wp - w - pl)))
+    xs = xp.reshape(b, hp // sh, sh, wp // sw, sw, cin).transpose(0, 1, 3, 2, 4, 5)
+    xs = xs.reshape(b, hp // sh, wp // sw, sh * sw * cin)
+    g = _kernel_grad_chunk(xs, dy, (bh, bw, sh * sw * cin, cout), (1, 1), ((0, 0), (0, 0)))
+    g = g.reshape(bh, bw, sh, sw, cin, cout).transpose(0, 2, 1, 3, 4, 5)
+    return g.reshape(bh * sh, bw * sw, cin, cout)[:kh, :kw]
 
 
 def _kernel_grad(x: jax.Array, dy: jax.Array, kernel_shape, strides, pads: Pads) -> jax.Array:
@@ -135,16 +176,84 @@ def _kernel_grad(x: jax.Array, dy: jax.Array, kernel_shape, strides, pads: Pads)
     return acc.astype(x.dtype)
 
 
+# -- convolutions over zero-dilated inputs, by phases ------------------------------------------
+
+
+def _phase_taps(k: int, s: int, lo: int, r: int) -> tuple[list[int], int]:
+    """Taps of output phase r of a 1-D conv over an s-dilated input padded by `lo`.
+
+    out[s*q + r] = sum_t z[q + e0 + t] * kernel[taps[t]]: returns (taps, e0); taps may be empty.
+    """
+    taps = [i for i in range(k) if (r + i - lo) % s == 0]
+    return taps, ((r + taps[0] - lo) // s if taps else 0)
+
+
+def _dilated_conv(z: jax.Array, kernel: jax.Array, strides, lo: Sequence[int], out_hw,
+                  conv_fn, combined: bool = False) -> jax.Array:
+    """`conv_general_dilated(z, kernel, 1, pads, lhs_dilation=strides)` with outputs out_hw.
+
+    The sub-pixel (phase) decomposition: output phase (r_h, r_w) is a stride-1 conv of the
+    undilated z with the kernel taps that hit its nonzeros (no multiplications by the zeros),
+    and the phases interleave (depth-to-space). `conv_fn(z, kernel, pads)` runs the stride-1
+    convs. combined=True runs them as one conv with s_h*s_w*C_out outputs over the union of
+    the offsets (zero taps where a phase has none): better when C_out alone is narrow.
+    """
+    n, zh, zw, _ = z.shape
+    kh, kw, _, cout = kernel.shape
+    (sh, sw), (out_h, out_w) = strides, out_hw
+    qh, qw = -(-out_h // sh), -(-out_w // sw)  # outputs per phase
+    phases_h = [_phase_taps(kh, sh, lo[0], r) for r in range(sh)]
+    phases_w = [_phase_taps(kw, sw, lo[1], r) for r in range(sw)]
+
+    def pads_for(e0, count, q, size):  # rows e0 .. q - 1 + e0 + count - 1 of z
+        return -e0, q - 1 + e0 + count - 1 - (size - 1)
+
+    if combined:
+        e_h = min(e for taps, e in phases_h if taps), max(e + len(t) - 1 for t, e in phases_h if t)
+        e_w = min(e for taps, e in phases_w if taps), max(e + len(t) - 1 for t, e in phases_w if t)
+        th, tw = e_h[1] - e_h[0] + 1, e_w[1] - e_w[0] + 1
+        idx_h = np.full((th, sh), kh)  # tap index per (offset, phase); k = a zero tap
+        idx_w = np.full((tw, sw), kw)
+        for idx, phases, e_min in ((idx_h, phases_h, e_h[0]), (idx_w, phases_w, e_w[0])):
+            for r, (taps, e0) in enumerate(phases):
+                for t, i in enumerate(taps):
+                    idx[e0 + t - e_min, r] = i
+        kz = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))
+        kc = kz[idx_h[:, None, :, None], idx_w[None, :, None, :]]  # [th, tw, sh, sw, cin, cout]
+        kc = kc.transpose(0, 1, 4, 2, 3, 5).reshape(th, tw, -1, sh * sw * cout)
+        y = conv_fn(z, kc, (pads_for(e_h[0], th, qh, zh), pads_for(e_w[0], tw, qw, zw)))
+        y = y.reshape(n, qh, qw, sh, sw, cout)
+    else:
+        rows = []
+        for taps_h, e0_h in phases_h:
+            cols = []
+            for taps_w, e0_w in phases_w:
+                if not taps_h or not taps_w:
+                    cols.append(jnp.zeros((n, qh, qw, cout), z.dtype))
+                    continue
+                sub = kernel[np.array(taps_h)][:, np.array(taps_w)]
+                cols.append(conv_fn(z, sub, (pads_for(e0_h, len(taps_h), qh, zh),
+                                             pads_for(e0_w, len(taps_w), qw, zw))))
+            rows.append(jnp.stack(cols, axis=3))  # [n, qh, qw, sw, cout]
+        y = jnp.stack(rows, axis=3)  # [n, qh, qw, sh, sw, cout]
+    y = y.transpose(0, 1, 3, 2, 4, 5).reshape(n, qh * sh, qw * sw, cout)
+    return y[:, :out_h, :out_w]
+
+
 def _input_grad(dy: jax.Array, kernel: jax.Array, in_hw, strides, pads: Pads) -> jax.Array:
-    """The conv's input gradient: dy (zero-dilated by the strides) conv the flipped kernel."""
+    """The conv's input gradient: dy, zero-dilated by the strides, conv the flipped kernel.
+
+    Stride 1: one lax conv (YNNPACK). Strided: by phases (XLA's own dilated conv is slow).
+    """
     kh, kw = kernel.shape[:2]
     flipped = jnp.transpose(kernel[::-1, ::-1], (0, 1, 3, 2))
-    dx_pads = []
-    for size, k, s, (lo, _), o in zip(in_hw, (kh, kw), strides, pads, dy.shape[1:3],
-                                      strict=True):
-        lo_dx = k - 1 - lo
-        dx_pads.append((lo_dx, size + k - 1 - lo_dx - ((o - 1) * s + 1)))
-    return _lax_conv(dy, flipped, pads=tuple(dx_pads), lhs_dilation=strides)
+    lo = (kh - 1 - pads[0][0], kw - 1 - pads[1][0])
+    if strides == (1, 1):
+        hi = tuple(size + k - 1 - low - o for size, k, low, o in zip(in_hw, (kh, kw), lo,
+                                                                  dy.shape[1:3], strict=True))
+        return _lax_conv(dy, flipped, pads=((lo[0], hi[0]), (lo[1], hi[1])))
+    return _dilated_conv(dy, flipped, strides, lo, in_hw,
+                         lambda z, k, p: _lax_conv(z, k, pads=p))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -167,28 +276,11 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def _conv_s1(x: jax.Array, kernel: jax.Array, pads: Pads) -> jax.Array:
+    """A stride-1 `_conv` (the signature `_dilated_conv` wants)."""
     return _conv(x, kernel, (1, 1), pads)
 
 
-# -- convolutions and transposed convolutions in terms of _conv_s1 ---------------------------
-
-
-def _space_to_depth_conv(x: jax.Array, kernel: jax.Array, strides, pads: Pads) -> jax.Array:
-    """A strided conv as a stride-1 conv over s_h x s_w space-to-depth blocks."""
-    n, h, w, c = x.shape
-    kh, kw, cin, cout = kernel.shape
-    (sh, sw), ((pt, pb), (pl, pr)) = strides, pads
-    oh, ow = (h + pt + pb - kh) // sh + 1, (w + pl + pr - kw) // sw + 1
-    bh, bw = -(-kh // sh), -(-kw // sw)  # kernel size in blocks
-    hp, wp = (oh + bh - 1) * sh, (ow + bw - 1) * sw  # padded input size the blocks cover
-    # Pad (or crop: rows past the last window are never read) to whole blocks.
-    xp = lax.pad(x, jnp.zeros((), x.dtype),
-                 ((0, 0, 0), (pt, hp - h - pt, 0), (pl, wp - w - pl, 0), (0, 0, 0)))
-    xs = xp.reshape(n, hp // sh, sh, wp // sw, sw, c).transpose(0, 1, 3, 2, 4, 5)
-    xs = xs.reshape(n, hp // sh, wp // sw, sh * sw * c)
-    kp = jnp.pad(kernel, ((0, bh * sh - kh), (0, bw * sw - kw), (0, 0), (0, 0)))
-    ks = kp.reshape(bh, sh, bw, sw, cin, cout).transpose(0, 2, 1, 3, 4, 5)
-    return _conv_s1(xs, ks.reshape(bh, bw, sh * sw * cin, cout), ((0, 0), (0, 0)))
+# -- the public functions -----------------------------------------------------------------
 
 
 def _pointwise_conv(x: jax.Array, kernel: jax.Array, strides, pads: Pads) -> jax.Array:
@@ -235,21 +327,6 @@ def _transpose_pads(padding, kernel_hw, strides) -> Pads:
     return tuple(pads)
 
 
-def _phase_taps(k: int, s: int, lo: int) -> tuple[int, np.ndarray]:
-    """For a conv over an s-dilated input padded by `lo`, per output phase r = p mod s:
-
-    out[s*q + r] = sum_e z[q + e] kernel[taps[e - e_min, r]] (taps == k: no tap, a zero).
-    Returns (e_min, taps [n_offsets, s]).
-    """
-    pairs = [(r, i, (r + i - lo) // s) for r in range(s) for i in range(k) if (r + i - lo) % s == 0]
-    offsets = [e for _, _, e in pairs]
-    e_min = min(offsets)
-    taps = np.full((max(offsets) - e_min + 1, s), k)
-    for r, i, e in pairs:
-        taps[e - e_min, r] = i
-    return e_min, taps
-
-
 def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: int | Sequence[int] = 1,
                      padding: str | Sequence[tuple[int, int]] = "SAME",
                      impl: str = "fast") -> jax.Array:
@@ -262,24 +339,12 @@ def conv_transpose2d(x: jax.Array, kernel: jax.Array, strides: int | Sequence[in
         raise ValueError(f"conv impl must be one of {IMPLS}, got {impl!r}")
     if strides == (1, 1):
         return _conv_s1(x, kernel, pads)
-    n, h, w, _ = x.shape
-    kh, kw, cin, cout = kernel.shape
-    (sh, sw), ((plo_h, phi_h), (plo_w, phi_w)) = strides, pads
-    out_h = (h - 1) * sh + 1 + plo_h + phi_h - kh + 1
-    out_w = (w - 1) * sw + 1 + plo_w + phi_w - kw + 1
-    qh, qw = -(-out_h // sh), -(-out_w // sw)  # outputs per phase
-    eh, taps_h = _phase_taps(kh, sh, plo_h)
-    ew, taps_w = _phase_taps(kw, sw, plo_w)
-    th, tw = taps_h.shape[0], taps_w.shape[0]
-    # Phase kernel [th, tw, C_in, sh * sw * C_out] gathered from the kernel plus a zero tap.
-    kz = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))
-    kc = kz[taps_h[:, None, :, None], taps_w[None, :, None, :]]  # [th, tw, sh, sw, cin, cout]
-    kc = kc.transpose(0, 1, 4, 2, 3, 5).reshape(th, tw, cin, sh * sw * cout)
-    # Input row q + e for q in [0, qh): pad (or crop) x to rows eh .. qh - 1 + eh + th - 1.
-    pads_s1 = ((-eh, qh + eh + th - 1 - h), (-ew, qw + ew + tw - 1 - w))
-    y = _conv_s1(x, kc, pads_s1)  # [n, qh, qw, sh * sw * cout]
-    y = y.reshape(n, qh, qw, sh, sw, cout).transpose(0, 1, 3, 2, 4, 5)
-    return y.reshape(n, qh * sh, qw * sw, cout)[:, :out_h, :out_w]
+    kh, kw, _, cout = kernel.shape
+    out_hw = tuple((size - 1) * s + 1 + lo + hi - k + 1
+                   for size, s, (lo, hi), k in zip(x.shape[1:3], strides, pads, (kh, kw),
+                                                   strict=True))
+    return _dilated_conv(x, kernel, strides, (pads[0][0], pads[1][0]), out_hw, _conv_s1,
+                         combined=cout < _NARROW)
 
 
 # -- flax modules ----------------------------------------------------------------------------

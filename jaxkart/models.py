@@ -65,7 +65,8 @@ def default_model_config() -> ml_collections.ConfigDict:
     # inputs to the action token, as the policy does at evaluation
     c.frozen_encoder = False  # the DT takes precomputed `image_embeddings` [B, T, 128]
     c.conv_impl = "fast"  # encoder/decoder convolutions (jaxkart.conv): "fast" (matmul kernel
-    # gradients: same parameters and results up to float rounding, much faster on CPU) or "xla"
+    # gradients: same parameters and results up to float rounding, faster backward on CPU) or
+    # "xla" (plain lax, = nn.Conv / nn.ConvTranspose)
     return c
 
 

@@ -24,29 +24,10 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from configs import full  # noqa: E402
 from jaxkart import training  # noqa: E402
-
-
-def random_batch(config, batch: int, time_steps: int, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    b, t = batch, time_steps
-    out = {
-        "velocity": rng.normal(0, 10, (b, t, 3)).astype(np.float32),
-        "rotation": rng.normal(0, 1, (b, t, 4)).astype(np.float32),
-        "actions": rng.uniform(0, 1, (b, t, 4)).astype(np.float32),
-        "returns_to_go": np.linspace(300, 0, t, dtype=np.float32)[None].repeat(b, 0),
-        "timesteps": np.arange(t, dtype=np.int32)[None].repeat(b, 0),
-        "mask": np.ones((b, t), bool),
-    }
-    if config.model.frozen_encoder:
-        out["image_embeddings"] = rng.normal(
-            size=(b, t, config.model.image_embed_dim)).astype(np.float32)
-    else:
-        out["images"] = rng.integers(0, 256, (b, t, *config.model.image_shape), dtype=np.uint8)
-    return out
+from jaxkart.bench import random_batch  # noqa: E402
 
 
 def _setup(frozen: bool, batch: int, time_steps: int, conv_impl: str | None):

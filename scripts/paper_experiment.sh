@@ -99,6 +99,8 @@ DriftModel=dt:$R/drift,FullModel=dt:$R/full,BC=dt:$R/bc,BC_top25=dt:$R/bc_top25"
 stage_results() {  # the tables, plots and training curves of this run, in results/
   mkdir -p "$RESULTS"
   cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
+  mkdir -p "$RESULTS/videos"
+  cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer nodrift drift full bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
