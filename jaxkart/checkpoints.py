@@ -34,7 +34,8 @@ VAL_LOSS = "val/loss"
 # Fields a rerun may change and still resume: they change how the run is watched or fed, or
 # (train.steps) how long it goes on, never what an already taken step computed.
 RESUMABLE_CHANGES = ("train.steps", "train.log_every", "train.progress_bar",
-                     "data.num_workers", "data.prefetch_buffer_size", "train.plot_every")
+                     "data.num_workers", "data.prefetch_buffer_size", "train.plot_every",
+                     "model.conv_impl")  # conv_impl: the same parameters and results
 
 
 class CheckpointError(RuntimeError):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxkart import bench
+from jaxkart import bench, policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,7 +51,7 @@ def test_short_mode_runs_every_part_and_writes_complete_json(tmp_path):
     assert bench.check_complete(result) == []
     assert set(bench.PARTS) <= set(result)
     assert result["torch"]["trained"]["framework"] == "pytorch"
-    assert result["policy"]["xla_flags"].endswith(bench.POLICY_XLA_FLAGS)
+    assert result["policy"]["xla_flags"].endswith(policy.POLICY_XLA_FLAGS)
     for mode in ("trained", "frozen"):
         assert result["derived"]["jax_over_torch"][mode] > 0
     assert "| train step |" in proc.stdout and "| game over whole laps |" in proc.stdout
