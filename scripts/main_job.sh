@@ -37,7 +37,8 @@ $PY evaluate.py --controllers "dt_small=dt:$RUN/full,coach,coach_drift,ai" --run
 cat <<MSG
 
 This was the SMALL DEFAULT: a demonstration that every stage runs (8 episodes, minutes of
-training on a CPU). It does not reproduce the paper. The paper's experiment uses
+training on a CPU). It is not the paper's experiment: bash scripts/paper_experiment.sh runs that
+(results/README.md). It uses
 configs/collect_paper.py and configs/collect_nodrift.py (data), configs/autoencoder.py, and
 configs/nodrift.py, configs/drift.py, configs/full.py (models), evaluated with 20 runs per
 controller: see the README.
