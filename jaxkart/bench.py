@@ -110,6 +110,24 @@ def random_batch(config, batch: int, time_steps: int, seed: int = 0) -> dict:
     return out
 
 
+def compiled_train_step(config, batch: int, time_steps: int):
+    """(mesh, task, state, device batch, compiled step, compile seconds) of `config` on a
+    random [batch, time_steps] batch, on all local devices."""
+    import jax
+
+    from jaxkart import training
+
+    config.data.batch_size = batch
+    mesh = training.make_mesh(0)
+    task = training.make_task(config, mesh)
+    state, _ = training.create_train_state(config, task)
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    device_batch = training.batch_putter(mesh)(random_batch(config, batch, time_steps))
+    start = time.perf_counter()
+    compiled = training.train_step.lower(state, device_batch, task).compile()
+    return mesh, task, state, device_batch, compiled, time.perf_counter() - start
+
+
 def bench_jax_train(size: str, frozen: bool, batch: int, time_steps: int, repeats: int,
                     cost_analysis: bool = False, conv_impl: str | None = None) -> dict:
     """Median timed `training.train_step` of the experiment's model; optional XLA FLOPs."""
@@ -120,15 +138,8 @@ def bench_jax_train(size: str, frozen: bool, batch: int, time_steps: int, repeat
     config = model_config(size, time_steps, frozen)
     if conv_impl is not None:
         config.model.conv_impl = conv_impl
-    config.data.batch_size = batch
-    mesh = training.make_mesh(0)
-    task = training.make_task(config, mesh)
-    state, _ = training.create_train_state(config, task)
-    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-    device_batch = training.batch_putter(mesh)(random_batch(config, batch, time_steps))
-    start = time.perf_counter()
-    compiled = training.train_step.lower(state, device_batch, task).compile()
-    compile_s = time.perf_counter() - start
+    mesh, task, state, device_batch, compiled, compile_s = compiled_train_step(
+        config, batch, time_steps)
     flops = None
     if cost_analysis:
         analysis = compiled.cost_analysis()

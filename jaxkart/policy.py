@@ -152,6 +152,16 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
     return _pack(action, outputs), state
 
 
+def _init_context(pol, config, variables, target_return, max_steps) -> None:
+    """What Policy and NaivePolicy share: model config, variables, target, max_steps, window."""
+    pol.model_config = _model_config(config)
+    pol.variables = variables
+    pol.target_return = float(target_return)
+    pol.max_steps = int(max_steps or pol.model_config.max_timestep)
+    k = int(pol.model_config.context_length)
+    pol.window = None if k >= pol.max_steps else k
+
+
 class Policy:
     """Host-side driver of the jitted `policy_step`; see the module docstring.
 
@@ -160,12 +170,8 @@ class Policy:
     """
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
-        self.model_config = _model_config(config)
-        self.variables = variables
-        self.target_return = float(target_return)
-        self.max_steps = int(max_steps or self.model_config.max_timestep)
+        _init_context(self, config, variables, target_return, max_steps)
         k = int(self.model_config.context_length)
-        self.window = None if k >= self.max_steps else k
         self.mode = "kv_cache" if self.window is None else "window"
         if self.window is not None and self.window > 256:
             warnings.warn(f"context_length {k} < max_steps {self.max_steps}: a {k}-step window is "
@@ -260,12 +266,7 @@ class NaivePolicy:
     """
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
-        self.model_config = _model_config(config)
-        self.variables = variables
-        self.target_return = float(target_return)
-        self.max_steps = int(max_steps or self.model_config.max_timestep)
-        k = int(self.model_config.context_length)
-        self.window = None if k >= self.max_steps else k
+        _init_context(self, config, variables, target_return, max_steps)
         model = models.DecisionTransformer(self.model_config)
         self._forward = jax.jit(functools.partial(model.apply, train=False))
         self.reset()

@@ -27,7 +27,7 @@ import jax  # noqa: E402
 
 from configs import full  # noqa: E402
 from jaxkart import training  # noqa: E402
-from jaxkart.bench import random_batch  # noqa: E402
+from jaxkart.bench import compiled_train_step  # noqa: E402
 
 
 def _setup(frozen: bool, batch: int, time_steps: int, conv_impl: str | None):
@@ -37,17 +37,7 @@ def _setup(frozen: bool, batch: int, time_steps: int, conv_impl: str | None):
     config.model.context_length = time_steps
     if conv_impl:
         config.model.conv_impl = conv_impl
-    config.data.batch_size = batch
-    mesh = training.make_mesh(0)
-    task = training.make_task(config, mesh)
-    state, _ = training.create_train_state(config, task)
-    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-    device_batch = training.batch_putter(mesh)(random_batch(config, batch, time_steps))
-
-    start = time.perf_counter()
-    compiled = training.train_step.lower(state, device_batch, task).compile()
-    compile_s = time.perf_counter() - start
-    del compiled
+    mesh, task, state, device_batch, _, compile_s = compiled_train_step(config, batch, time_steps)
     holder = {"state": state}
 
     def step() -> tuple[float, dict]:
