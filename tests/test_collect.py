@@ -127,19 +127,25 @@ def test_resume_after_kill_9_of_main_process(tmp_path):
 @pytest.mark.slow
 def test_killed_worker_is_replaced_and_its_episode_redone(tmp_path):
     store = tmp_path / "store"
-    config = write_schedule_config(tmp_path, store, max_steps=80)
+    config = write_schedule_config(tmp_path, store, max_steps=200)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "collect.py", "--config", str(config)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
-    def workers():
-        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "multiprocessing"],
+    def children(pid, pattern):
+        out = subprocess.run(["pgrep", "-P", str(pid), "-f", pattern],
                              capture_output=True, text=True).stdout.split()
-        return [int(pid) for pid in out]
+        return [int(p) for p in out]
 
-    _wait_for(lambda: len(workers()) >= 2, 120, "worker processes")
-    time.sleep(8)  # the games are running their races
-    os.kill(workers()[-1], signal.SIGKILL)
+    def playing_workers():
+        # Pool workers run `spawn_main` (the resource tracker, also a child, does not); a
+        # worker with an Xvfb child is inside run_episode: it starts its game there.
+        return [w for w in children(proc.pid, "spawn_main") if children(w, "Xvfb")]
+
+    playing = []
+    _wait_for(lambda: playing.extend(playing_workers()) or playing, 120,
+              "a worker playing an episode")
+    os.kill(playing[0], signal.SIGKILL)
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr[-3000:]
     assert "redoing" in stdout + stderr
