@@ -17,7 +17,8 @@ The unperturbed lap (seed base_seed, no perturbation) of each controller is repo
 
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
 "coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
-Decision Transformers "[NAME=]dt:<workdir>[@best|@latest]", and aim-point planners
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R]" (R: that DT's own
+target return, instead of --target_return; for a sweep, one name per target), and aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
 planners are rendered; the others run without graphics. Each episode runs in a worker process
@@ -70,7 +71,7 @@ BUILTIN_CONTROLLERS = {
     "coach_drift": "aim-point coach, drift on",
     "ai": "the game's AI",
 }
-CONTROLLER_HELP = ("use coach, coach_drift, ai, [NAME=]dt:<workdir>[@best|@latest] or "
+CONTROLLER_HELP = ("use coach, coach_drift, ai, [NAME=]dt:<workdir>[@best|@latest][#target=R] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
@@ -95,6 +96,7 @@ class ControllerSpec:
     image_shape: tuple[int, int, int] = IMAGE_SHAPE  # rendered frame size (a model's own)
     checkpoint_step: int | None = None  # dt, planner: the step of the checkpoint evaluated
     drift: bool = True  # planner: the coach's heuristic may drift (planner_nodrift: never)
+    target_return: float | None = None  # dt: its own first return-to-go (None: the protocol's)
 
     @property
     def render(self) -> bool:
@@ -130,7 +132,12 @@ class ControllerSpec:
                        image_shape=list(self.image_shape))
         if self.kind == "planner":
             out["drift"] = self.drift
+        if self.target_return is not None:
+            out["target_return"] = self.target_return
         return out
+
+    def effective_target_return(self, protocol: "Protocol") -> float:
+        return protocol.target_return if self.target_return is None else self.target_return
 
 
 def safe_name(name: str) -> str:
@@ -138,8 +145,8 @@ def safe_name(name: str) -> str:
 
 
 def parse_controller(text: str) -> ControllerSpec:
-    """"coach" | "coach_drift" | "ai" | "[NAME=]<kind>:<workdir>[@best|@latest]" -> a spec,
-    kind one of dt, planner, planner_nodrift.
+    """"coach" | "coach_drift" | "ai" | "[NAME=]<kind>:<workdir>[@best|@latest][#target=R]"
+    -> a spec, kind one of dt, planner, planner_nodrift (#target=R: dt only).
 
     The default name is "<kind>:<workdir's basename>" (plus "@latest" for the latest
     checkpoint).
@@ -151,6 +158,20 @@ def parse_controller(text: str) -> ControllerSpec:
     if not match or not match.group(3):
         raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
     name, prefix, workdir = match.group(1) or "", match.group(2), match.group(3)
+    target_return = None
+    if "#" in workdir:
+        workdir, option = workdir.rsplit("#", 1)
+        value = re.fullmatch(r"target=([-+0-9.eE]+)", option)
+        try:
+            target_return = float(value.group(1)) if value else None
+        except ValueError:
+            target_return = None
+        if target_return is None or not np.isfinite(target_return):
+            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
+                                  f"e.g. dt:runs/full#target=300")
+        if prefix != "dt":
+            raise EvaluationError(f"controller {text!r}: #target= is for dt: controllers "
+                                  f"only (a planner has no return to condition on)")
     which = "best"
     match = re.fullmatch(r"(.*)@(best|latest)", workdir)
     if match:
@@ -162,9 +183,16 @@ def parse_controller(text: str) -> ControllerSpec:
     if not name:
         name = (f"{prefix}:{Path(workdir).name or workdir}"
                 + ("@latest" if which == "latest" else ""))
+    if target_return is not None and not match_name(text):
+        name += f"#target={target_return:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=str(Path(workdir).absolute()), which=which,
-                          drift=prefix != "planner_nodrift")
+                          drift=prefix != "planner_nodrift", target_return=target_return)
+
+
+def match_name(text: str) -> bool:
+    """Whether a controller string names itself (NAME=...)."""
+    return re.match(rf"[^=]*=(?:{'|'.join(WORKDIR_CONTROLLERS)}):", text.strip()) is not None
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
@@ -250,7 +278,7 @@ class _DTDriver:
 
         config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
         self.policy = policy.make_policy_fn(config, variables,
-                                            target_return=protocol.target_return,
+                                            target_return=spec.effective_target_return(protocol),
                                             max_steps=protocol.max_steps)
 
     def reset(self, seed, target_return):
@@ -423,12 +451,14 @@ def run_job(job: EpisodeJob) -> dict:
               if job.perturb and spec.perturbable else None)
     frames = [] if job.video_path else None
     record = play_episode(env, driver, seed=job.seed, steer_perturbation=steers,
-                          target_return=protocol.target_return, frames=frames,
+                          target_return=spec.effective_target_return(protocol), frames=frames,
                           progress=_WORKER["queue"].put)
     record = {"controller": spec.name, "kind": spec.kind,
               "run": UNPERTURBED if job.run is None else job.run,
               "perturbed": bool(job.perturb and spec.perturbable), **record,
               "checkpoint_step": spec.checkpoint_step, "rendered": job.render}
+    if spec.kind == "dt":
+        record["target_return"] = spec.effective_target_return(protocol)
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path
@@ -703,6 +733,7 @@ def summarize(run_records) -> list[dict]:
             "finish_rate": float(np.mean([bool(r["finished"]) for r in records])),
             "mean_rescues": float(np.mean([r["rescues"] for r in records])),
             "perturbed_runs": int(sum(bool(r.get("perturbed")) for r in records)),
+            "target_return": records[0].get("target_return"),
         })
     return rows
 
@@ -747,6 +778,11 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
         out.append(f"| {row['controller']} | {row['runs']} | "
                    + " | ".join(_fmt(s[k]) for k in STAT_NAMES)
                    + f" | {row['finish_rate']:.2f} | {row['mean_rescues']:.2f} |")
+    own = [f"{row['controller']} {_fmt(float(row['target_return']))}" for row in rows
+           if row.get("target_return") is not None
+           and float(row["target_return"]) != float(protocol.target_return)]
+    if own:
+        out += ["", "Target returns other than the protocol's: " + ", ".join(own) + "."]
     out += ["", "## Returns", "",
             "| Controller | Mean | Median | Std | Max | Min | Range |",
             "| --- | --- | --- | --- | --- | --- | --- |"]

@@ -5,10 +5,10 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
-# JAXKART_DT_STEPS (800), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +20,7 @@ AE_STEPS="${JAXKART_AE_STEPS:-2000}"
 PLANNER_STEPS="${JAXKART_PLANNER_STEPS:-1500}"
 PLANNER_STEER_STEPS="${JAXKART_PLANNER_STEER_STEPS:-750}"
 DT_STEPS="${JAXKART_DT_STEPS:-800}"
+DT_LONG_STEPS="${JAXKART_DT_LONG_STEPS:-3000}"
 RUNS="${JAXKART_EVAL_RUNS:-20}"
 RESULTS=results/lighthouse
 
@@ -81,6 +82,16 @@ stage_full() {  # steer + acceleration + drift, from the autoencoder, the paper'
   $PY train.py --config configs/full.py --workdir "$R/full" --config.data.store="$PAPER" \
     --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
+# The same two variants trained longer (JAXKART_DT_LONG_STEPS), the later flag wins.
+stage_drift_long() {
+  $PY train.py --config configs/drift.py --workdir "$R/drift_long" \
+    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}" \
+    --config.train.steps="$DT_LONG_STEPS"
+}
+stage_full_long() {
+  $PY train.py --config configs/full.py --workdir "$R/full_long" --config.data.store="$PAPER" \
+    --config.init_encoder_from="$ENCODER" "${DT[@]}" --config.train.steps="$DT_LONG_STEPS"
+}
 stage_bc() {  # the FullModel's network without return conditioning
   $PY train.py --config configs/bc.py --workdir "$R/bc" --config.data.store="$PAPER" \
     --config.init_encoder_from="$ENCODER" "${DT[@]}"
@@ -112,10 +123,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer nodrift drift full bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results)" >&2
     exit 2
   fi
 done

@@ -119,6 +119,20 @@ def test_parse_controllers():
         ev.parse_controllers(["dt:runs/full@newest"])
     with pytest.raises(ev.EvaluationError, match="both named"):
         ev.parse_controllers(["dt:a/full", "dt:b/full"])
+    # A DT's own target return: in its default name, its description and its runs.
+    own, named, plain = ev.parse_controllers("dt:runs/full#target=300,hi=dt:runs/full@latest"
+                                             "#target=1e3,dt:runs/full@latest")
+    assert (own.name, own.which, own.target_return) == ("dt:full#target=300", "best", 300.0)
+    assert (named.name, named.which, named.target_return) == ("hi", "latest", 1000.0)
+    assert own.workdir == plain.workdir and plain.target_return is None
+    assert own.describe()["target_return"] == 300.0 and "target_return" not in plain.describe()
+    protocol = ev.Protocol(target_return=500.0)
+    assert [s.effective_target_return(protocol) for s in (own, named, plain)] == [300, 1000, 500]
+    for bad, message in (("dt:runs/full#target=abc", "target=<a number>"),
+                         ("dt:runs/full#speed=3", "target=<a number>"),
+                         ("planner:runs/p#target=300", "dt: controllers only")):
+        with pytest.raises(ev.EvaluationError, match=message):
+            ev.parse_controller(bad)
 
 
 def test_perturbation_depends_on_the_seed_only():
@@ -258,16 +272,20 @@ def dt_workdir(tmp_path_factory):
 def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
     out = tmp_path / "eval"
     # Two episodes each (run 0 and the unperturbed lap): rendered DT episodes are slow here.
-    run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach", "--runs", 1,
+    run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach,"
+                      f"low=dt:{dt_workdir}@latest#target=20", "--runs", 1,
                       "--max_steps", 60, "--video", "--video_format", "gif", "--out", out)
     assert run.returncode == 0, run.stderr[-3000:]
     markdown = (out / "results.md").read_text()
     for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
-        assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach"]
+        assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach", "low"]
+    assert "Target returns other than the protocol's: low 20." in markdown
+    assert json.loads((out / "runs" / "low" / "run_0000.json").read_text())[
+        "target_return"] == 20.0
     records = [json.loads((out / "runs" / "tiny" / f"{r}.json").read_text())
                for r in ("run_0000", "unperturbed")]
     assert all(r["rendered"] and r["steps"] == 60 and r["checkpoint_step"] == 1
-               for r in records)
+               and r["target_return"] == 500.0 for r in records)
     perturbed, unperturbed = records
     # The time limit cuts the perturbation short: it starts after the ~50-step countdown.
     assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
