@@ -35,7 +35,8 @@ VAL_LOSS = "val/loss"
 # (train.steps) how long it goes on, never what an already taken step computed.
 RESUMABLE_CHANGES = ("train.steps", "train.log_every", "train.progress_bar",
                      "data.num_workers", "data.prefetch_buffer_size", "train.plot_every",
-                     "model.conv_impl")  # conv_impl: the same parameters and results
+                     "model.conv_impl", "model.attention_block")  # the same parameters and
+# results up to float rounding
 
 
 class CheckpointError(RuntimeError):

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from jaxkart import attention as attention_lib
 from jaxkart import conv as conv_lib
 
 ACTION_NAMES = ("steer", "acceleration", "drift", "brake")  # order of `actions` [..., 4]
@@ -64,6 +65,9 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.fixed_action_inputs = True  # feed fixed_actions (not the data's) for unpredicted actions'
     # inputs to the action token, as the policy does at evaluation
     c.frozen_encoder = False  # the DT takes precomputed `image_embeddings` [B, T, 128]
+    c.attention_block = 300  # causal self-attention in query blocks of this many tokens
+    # (jaxkart.attention: skips the masked half of the products, hand-written backward; same
+    # results up to float rounding); 0: plain masked einsum attention
     c.conv_impl = "fast"  # encoder/decoder convolutions (jaxkart.conv): "fast" (matmul kernel
     # gradients: same parameters and results up to float rounding, faster backward on CPU) or
     # "xla" (plain lax, = nn.Conv / nn.ConvTranspose)
@@ -238,6 +242,7 @@ class Attention(nn.Module):
     embed_dim: int
     n_heads: int
     dropout: float
+    block: int = 0  # > 0: causal self-attention in query blocks (jaxkart.attention)
 
     def setup(self):
         head_dim = self.embed_dim // self.n_heads
@@ -258,6 +263,11 @@ class Attention(nn.Module):
         v [B, heads, Lk, hd], the operand layouts of plain matmuls, so that XLA CPU does not
         transpose the whole cache every step.
         """
+        if self.block > 0 and not cached and q.shape[1] == k.shape[1]:
+            rng = self.make_rng("dropout") if train and self.dropout > 0 else None
+            out = attention_lib.blocked_causal_attention(
+                q, k, v, allowed, block=self.block, dropout_rate=self.dropout, dropout_rng=rng)
+            return self.out(out)
         k_spec, v_spec = ("bhdk", "bhkd") if cached else ("bkhd", "bkhd")
         logits = jnp.einsum(f"bqhd,{k_spec}->bhqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
         logits = jnp.where(allowed, logits, _MASKED_LOGIT)
@@ -276,7 +286,8 @@ class TransformerBlock(nn.Module):
     def setup(self):
         cfg = self.config
         self.ln_attn = nn.LayerNorm(epsilon=1e-5)
-        self.attention = Attention(cfg.embed_dim, cfg.n_heads, cfg.dropout)
+        self.attention = Attention(cfg.embed_dim, cfg.n_heads, cfg.dropout,
+                                   int(cfg.get("attention_block", 0)))
         self.ln_mlp = nn.LayerNorm(epsilon=1e-5)
         self.mlp_in = nn.Dense(cfg.mlp_dim, kernel_init=_dense_init)
         self.mlp_out = nn.Dense(cfg.embed_dim, kernel_init=_dense_init)

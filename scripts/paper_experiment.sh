@@ -5,7 +5,7 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
@@ -69,6 +69,17 @@ stage_planner_steer() {  # ... then trained on with the coach's steer at 15 m/s 
     --config.init_from="$R/planner" --config.train.steps="$PLANNER_STEER_STEPS" \
     --config.loss.planner_steer_speed=15
 }
+# The same two planner stages from the grayscale autoencoder: which autoencoder controls better.
+stage_planner_gray() {
+  $PY train.py --config configs/planner.py --workdir "$R/planner_gray" "${PLANNER[@]}" \
+    --config.model.grayscale=True --config.init_encoder_from="$R/ae_gray" \
+    --config.train.steps="$PLANNER_STEPS" --config.loss.planner_steer_speed=0
+}
+stage_planner_steer_gray() {
+  $PY train.py --config configs/planner.py --workdir "$R/planner_steer_gray" "${PLANNER[@]}" \
+    --config.model.grayscale=True --config.init_from="$R/planner_gray" \
+    --config.train.steps="$PLANNER_STEER_STEPS" --config.loss.planner_steer_speed=15
+}
 
 stage_nodrift() {  # steer only, on the no-drift set
   $PY train.py --config configs/nodrift.py --workdir "$R/nodrift" --config.data.store="$NODRIFT" \
@@ -104,7 +115,11 @@ stage_bc_top() {  # ... on the best 25% of the training episodes by return
 stage_eval() {
   $PY evaluate.py --runs "$RUNS" --out "$R/eval" --video --controllers \
 "coach,coach_drift,ai,planner=planner:$R/planner,planner_steer=planner:$R/planner_steer,NoDriftModel=dt:$R/nodrift,\
-DriftModel=dt:$R/drift,FullModel=dt:$R/full,BC=dt:$R/bc,BC_top25=dt:$R/bc_top25"
+DriftModel=dt:$R/drift,FullModel=dt:$R/full,BC=dt:$R/bc,BC_top25=dt:$R/bc_top25,\
+planner_gray=planner:$R/planner_gray,planner_steer_gray=planner:$R/planner_steer_gray,\
+DriftModel_long=dt:$R/drift_long,FullModel_long=dt:$R/full_long,\
+DriftModel_long_t285=dt:$R/drift_long#target=285,DriftModel_long_t350=dt:$R/drift_long#target=350,\
+FullModel_long_t285=dt:$R/full_long#target=285"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -112,7 +127,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
   mkdir -p "$RESULTS/videos"
   cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
-  for run in ae_rgb ae_gray planner planner_steer nodrift drift full bc bc_top25; do
+  for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
+      full drift_long full_long bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -123,10 +139,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer nodrift drift full drift_long full_long bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long bc bc_top eval results)" >&2
     exit 2
   fi
 done
