@@ -270,6 +270,33 @@ def bench_naive_steps(pol, steps, reps, rng, shape) -> dict:
     return out
 
 
+def policy_floors(config, variables, max_steps: int, reps: int, rng, shape) -> dict:
+    """What a kv-cache action cannot avoid: encoding the new frame (the jitted embedding of
+    one observation) and reading the whole cache once (a jitted sum over an f32 array of the
+    cache's size: the memory floor at this machine's bandwidth)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxkart import models, policy
+
+    dt = models.DecisionTransformer
+    model = dt(config)
+    obs = _observation(rng, shape)
+    frame = policy._frame_batch(config, jnp.asarray(obs["image"]), jnp.asarray(obs["velocity"]),
+                                jnp.asarray(obs["rotation"]))
+    embed = jax.jit(lambda v, f: model.apply(v, f, train=False, method=dt.embed_states))
+    cache = models.init_cache(config, 1, max_steps)
+    size = sum(int(x.size) for x in jax.tree_util.tree_leaves(cache))
+    flat = jnp.asarray(np.random.default_rng(1).normal(size=size).astype(np.float32))
+    read = jax.jit(jnp.sum)
+    embed_s = _median_timed(lambda: embed(variables, frame).block_until_ready(), 3, reps)
+    read_s = _median_timed(lambda: read(flat).block_until_ready(), 3, reps)
+    return {"image_embedding_ms": 1e3 * statistics.median(embed_s),
+            "cache_read_ms": 1e3 * statistics.median(read_s), "cache_mb": 4 * size / 1e6,
+            "cache_read_gb_per_s": 4 * size / statistics.median(read_s) / 1e9}
+
+
 def part_policy(s: dict) -> dict:
     import jax
 
@@ -293,6 +320,8 @@ def part_policy(s: dict) -> dict:
     naive_steps = [x for x in steps if x <= 1000]
     naive = policy.NaivePolicy(config, variables, **kwargs)
     out["naive"] = bench_naive_steps(naive, naive_steps, s["naive_reps"], rng, shape)
+    out["floors"] = policy_floors(config, variables, s["policy_max_steps"], s["policy_reps"],
+                                  rng, shape)
     return out
 
 
@@ -373,7 +402,8 @@ REQUIRED = {
     "torch": ["trained.timesteps_per_s", "frozen.timesteps_per_s", "trained.params"],
     "flops": ["train_step_flops", "achieved_flops_per_s", "matmul.peak_flops_per_s",
               "fraction_of_matmul_peak"],
-    "policy": ["kv_cache", "window", "naive"],
+    "policy": ["kv_cache", "window", "naive", "floors.image_embedding_ms",
+               "floors.cache_read_ms"],
     "game": ["rendered_one_env_fps", "collector_fps_total", "no_render_steps_per_s"],
 }
 
@@ -453,6 +483,12 @@ def format_table(result: dict) -> str:
             cells = [f"{pol[mode][k]['median_ms']:.2f} / {pol[mode][k]['p99_ms']:.2f}"
                      if k in pol[mode] else "-" for k in steps]
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        floors = pol.get("floors")
+        if floors:
+            lines += ["", f"Per kv-cache action, unavoidable: encoding the frame "
+                      f"{floors['image_embedding_ms']:.2f} ms; reading the "
+                      f"{floors['cache_mb']:.1f} MB cache once {floors['cache_read_ms']:.2f} ms "
+                      f"({floors['cache_read_gb_per_s']:.1f} GB/s, one thread)."]
         lines.append("")
     game = result.get("game")
     if game:

@@ -807,8 +807,10 @@ def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int) -> st
 
 
 def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None = None) -> None:
-    """Bar chart of the median of `key` ("steps" or "return") per controller, with min/max
-    error bars (PNG)."""
+    """Horizontal bars of the median of `key` ("steps" or "return") per controller, in table
+    order, with min/max whiskers and the median written at each bar; dashed lines mark the
+    built-in controllers (coach, coach_drift, ai) so every other bar reads against them. The
+    axis starts near the smallest minimum, not at 0, so close medians stay apart (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -816,19 +818,33 @@ def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None =
 
     names = [row["controller"] for row in rows]
     medians = np.array([row[key]["median"] for row in rows], np.float64)
-    low = medians - np.array([row[key]["min"] for row in rows], np.float64)
-    high = np.array([row[key]["max"] for row in rows], np.float64) - medians
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(rows) + 1.5), 4.0), dpi=100)
-    bars = ax.bar(range(len(rows)), medians, yerr=[low, high], capsize=6,
-                  color="tab:blue", alpha=0.8, error_kw={"elinewidth": 1.2})
-    for bar, value in zip(bars, medians, strict=True):  # inside the bar: clear of the bars
-        ax.annotate(_fmt(float(value), 1), (bar.get_x() + bar.get_width() / 2, value / 2),
-                    ha="center", va="center", fontsize=9, color="white")
-    ax.set_xticks(range(len(rows)), names, rotation=20 if len(rows) > 3 else 0, ha="right"
-                  if len(rows) > 3 else "center")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title or f"median {key} (error bars: min / max)", fontsize=9)
-    ax.grid(axis="y", alpha=0.3)
+    mins = np.array([row[key]["min"] for row in rows], np.float64)
+    maxs = np.array([row[key]["max"] for row in rows], np.float64)
+    y = np.arange(len(rows))[::-1]  # the first row on top
+    fig, ax = plt.subplots(figsize=(8.0, max(2.5, 0.38 * len(rows) + 1.2)), dpi=110)
+    colors = ["tab:gray" if row.get("kind") in BUILTIN_CONTROLLERS else "tab:blue"
+              for row in rows]
+    span = float(np.nanmax(maxs) - np.nanmin(mins)) or 1.0
+    left = float(np.nanmin(mins)) - 0.08 * span
+    ax.barh(y, medians - left, left=left, color=colors, alpha=0.85, height=0.7)
+    ax.errorbar(medians, y, xerr=[medians - mins, maxs - medians], fmt="none", ecolor="black",
+                elinewidth=1.0, capsize=3)
+    for yi, value in zip(y, medians, strict=True):
+        ax.annotate(_fmt(float(value), 1), (left + 0.01 * span, yi), ha="left", va="center",
+                    fontsize=8, color="white", fontweight="bold")
+    styles = {"coach": "tab:green", "coach_drift": "tab:olive", "ai": "tab:red"}
+    for row, value in zip(rows, medians, strict=True):
+        if row["controller"] in styles and row.get("kind") == row["controller"]:
+            ax.axvline(value, color=styles[row["controller"]], linestyle="--", linewidth=1.0,
+                       label=f"{row['controller']} median {_fmt(float(value), 1)}")
+    ax.set_yticks(y, names, fontsize=8)
+    ax.set_xlim(left, float(np.nanmax(maxs)) + 0.03 * span)
+    ax.set_xlabel(ylabel)
+    ax.set_title(title or f"median {key} (whiskers: min / max)", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3,
+                  frameon=False)
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
@@ -859,9 +875,9 @@ def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
         r for r in unperturbed if r.get("run") == UNPERTURBED])
     markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs)
     plot_bars(rows, "steps", out / "median_steps.png", "steps (lower is faster)",
-              f"median steps, {runs} runs on {protocol.track} (error bars: min, max)")
+              f"median steps, {runs} runs on {protocol.track} (whiskers: min, max)")
     plot_bars(rows, "return", out / "median_return.png", "return",
-              f"median return, {runs} runs on {protocol.track} (error bars: min, max)")
+              f"median return, {runs} runs on {protocol.track} (whiskers: min, max)")
     summary = {"protocol": protocol.to_dict(), "runs_per_controller": runs,
                "controllers": controllers or {}, "table": rows,
                "unperturbed": [{k: r[k] for k in ("controller", "seed", "steps", "return",
