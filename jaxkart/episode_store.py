@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
 import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -37,6 +38,19 @@ META_FILE = "meta.json"
 EPISODE_PREFIX = "episode_"
 TMP_PREFIX = "."
 ACTION_NAMES = ("steer", "acceleration", "drift", "brake")
+
+# np.load parses each .npy header with ast.literal_eval, and CPython 3.11's compiler is not
+# thread-safe there: grain's reader threads opening arrays at once crashed a training run
+# ("SystemError: AST constructor recursion depth mismatch"). Every memory-mapped open goes
+# through this lock (opening is cheap; reading the slices after it is not serialised).
+_NPY_OPEN_LOCK = threading.Lock()
+
+
+def open_memmap(path) -> np.ndarray:
+    """np.load(path, mmap_mode="r", allow_pickle=False), safe to call from several threads."""
+    with _NPY_OPEN_LOCK:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+
 
 # name -> (dtype, trailing shape); T is the leading dimension of every array.
 ARRAY_SPECS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
@@ -199,7 +213,7 @@ class Episode:
             file = self.path / f"{key}.npy"
             if not file.exists():
                 raise KeyError(f"episode {self.path} has no array {key!r}")
-            self._arrays[key] = np.load(file, mmap_mode="r", allow_pickle=False)
+            self._arrays[key] = open_memmap(file)
         return self._arrays[key]
 
     images = property(lambda self: self.array("images"))
@@ -276,7 +290,7 @@ def check_episode(path: str | os.PathLike) -> list[str]:
             problems.append(f"unknown array {key!r} in meta")
             continue
         try:
-            arr = np.load(path / f"{key}.npy", mmap_mode="r", allow_pickle=False)
+            arr = open_memmap(path / f"{key}.npy")
         except (OSError, ValueError) as e:
             problems.append(f"{key}.npy unreadable: {e}")
             continue

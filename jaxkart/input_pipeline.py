@@ -223,8 +223,11 @@ class SequenceSource(_LazyEpisodes):
         if self.embeddings is None:
             return "images", self.episode(index).images[start:stop]
         key = self.episodes[index].key
-        if isinstance(self.embeddings, str):
-            table = np.load(os.path.join(self.embeddings, f"{key}.npy"), mmap_mode="r")
+        if isinstance(self.embeddings, str):  # opened once per episode, memory-mapped
+            tables = self.__dict__.setdefault("_tables", {})
+            if key not in tables:
+                tables[key] = episode_store.open_memmap(os.path.join(self.embeddings, f"{key}.npy"))
+            table = tables[key]
         else:
             table = self.embeddings[key]
         return "image_embeddings", np.asarray(table[start:stop], np.float32)

@@ -231,6 +231,28 @@ def test_cached_embeddings_replace_images(episodes):
     assert not example["image_embeddings"][:16 - steps].any()
 
 
+def test_embedding_directory_read_from_many_threads(episodes, tmp_path):
+    """A directory of embedding tables (the shared cache) read by 8 threads at once, as grain's
+    reader threads do: every window right, each table opened once (np.load's header parsing
+    is not thread-safe on CPython 3.11; the opens are serialised, the reads are not)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    table = {ref.key: np.random.default_rng(i).normal(size=(ref.steps, 5)).astype(np.float32)
+             for i, ref in enumerate(episodes)}
+    for key, value in table.items():
+        np.save(tmp_path / f"{key}.npy", value)
+    windows = input_pipeline.episode_windows(episodes, 16) * 50
+    source = input_pipeline.SequenceSource(episodes, windows, 16, "left",
+                                           embeddings=str(tmp_path))
+    with ThreadPoolExecutor(8) as pool:
+        examples = list(pool.map(source.__getitem__, range(len(windows))))
+    for (index, start, stop), example in zip(windows, examples, strict=True):
+        steps = stop - start
+        np.testing.assert_array_equal(example["image_embeddings"][16 - steps:],
+                                      table[episodes[index].key][start:stop])
+    assert sorted(source._tables) == sorted(table)
+
+
 def test_create_splits_from_config(store):
     config = default.get_config()
     config.data.store = str(store)
