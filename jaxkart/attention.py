@@ -41,8 +41,8 @@ def block_bounds(length: int, block: int) -> list[tuple[int, int]]:
 def dropout_keep_masks(rng, shape_bh: int, length: int, block: int, rate: float):
     """One bool keep mask [BH, e - s, e] per query block, each entry kept with 1 - rate.
 
-    The bits come from an "rbg" key (XLA's RngBitGenerator) seeded from `rng`: on the CPU it
-    drew these masks about 2x faster than the default threefry (deterministic all the same).
+    The bits come from an "rbg" key (XLA's RngBitGenerator) seeded from `rng`: cheaper on the
+    CPU than the default threefry, and deterministic all the same.
     """
     rng = jax.random.wrap_key_data(jax.random.bits(rng, (4,), jnp.uint32), impl="rbg")
     return tuple(jax.random.bernoulli(jax.random.fold_in(rng, i), 1.0 - rate,

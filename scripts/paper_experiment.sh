@@ -5,7 +5,7 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
@@ -112,6 +112,12 @@ stage_drift_k60() {  # drift_long with 60-step windows (3x the context)
     --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}" \
     --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS"
 }
+stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
+  $PY train.py --config configs/drift.py --workdir "$R/drift_k60_ft" \
+    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/drift_k60" "${DT[@]}" \
+    --config.model.context_length=60 --config.optim.learning_rate=1e-4 \
+    --config.optim.warmup_steps=50 --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
+}
 stage_full_long() {
   $PY train.py --config configs/full.py --workdir "$R/full_long" --config.data.store="$PAPER" \
     --config.init_encoder_from="$ENCODER" "${DT[@]}" --config.train.steps="$DT_LONG_STEPS"
@@ -134,7 +140,8 @@ DriftModel_long=dt:$R/drift_long,FullModel_long=dt:$R/full_long,\
 DriftModel_long_t285=dt:$R/drift_long#target=285,DriftModel_long_t350=dt:$R/drift_long#target=350,\
 FullModel_long_t285=dt:$R/full_long#target=285,\
 DriftModel_long_t275=dt:$R/drift_long#target=275,DriftModel_xl=dt:$R/drift_xl#target=285,\
-DriftModel_xl_t275=dt:$R/drift_xl#target=275,DriftModel_k60=dt:$R/drift_k60#target=285"
+DriftModel_xl_t275=dt:$R/drift_xl#target=275,DriftModel_k60=dt:$R/drift_k60#target=285,\
+DriftModel_k60_ft=dt:$R/drift_k60_ft#target=285"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -143,7 +150,7 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   mkdir -p "$RESULTS/videos"
   cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
-      full drift_long full_long drift_xl drift_k60 bc bc_top25; do
+      full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -154,10 +161,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results)" >&2
     exit 2
   fi
 done

@@ -23,9 +23,11 @@ def test_check_complete_finds_missing_and_bad_fields():
     assert "train.frozen.timesteps_per_s = nan is not a positive number" in problems
     assert "train.frozen.step_s_median" not in " ".join(problems)
     policy = {"policy": {"kv_cache": {"10": {"median_ms": 1.0, "p99_ms": 2.0}},
-                         "window": {"K": 4}, "naive": {"10": {"median_ms": 0.0, "p99_ms": 1.0}}}}
+                         "window": {"K": 4}, "naive": {"10": {"median_ms": 0.0, "p99_ms": 1.0}},
+                         "floors": {"image_embedding_ms": 1.0}}}
     problems = bench.check_complete(policy, ["policy"])
-    assert problems == ["policy.window has no steps", "policy.naive.10 has no latencies"]
+    assert problems == ["policy.window has no steps", "policy.naive.10 has no latencies",
+                        "policy.floors.cache_read_ms is missing"]
 
 
 def test_bad_arguments_fail_with_one_line(tmp_path):
