@@ -9,7 +9,7 @@
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
-# (8000: drift_xl), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# (8000: drift_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -148,7 +148,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   mkdir -p "$RESULTS"
   cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
   mkdir -p "$RESULTS/videos"
-  cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
+  cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
+    "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
       full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
