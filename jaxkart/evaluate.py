@@ -158,14 +158,15 @@ def parse_controller(text: str) -> ControllerSpec:
     if not match or not match.group(3):
         raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
     name, prefix, workdir = match.group(1) or "", match.group(2), match.group(3)
+    named = match.group(1) is not None
     target_return = None
     if "#" in workdir:
         workdir, option = workdir.rsplit("#", 1)
-        value = re.fullmatch(r"target=([-+0-9.eE]+)", option)
         try:
-            target_return = float(value.group(1)) if value else None
+            target_return = float(option.removeprefix("target=")) \
+                if option.startswith("target=") else None
         except ValueError:
-            target_return = None
+            pass
         if target_return is None or not np.isfinite(target_return):
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
                                   f"e.g. dt:runs/full#target=300")
@@ -183,16 +184,11 @@ def parse_controller(text: str) -> ControllerSpec:
     if not name:
         name = (f"{prefix}:{Path(workdir).name or workdir}"
                 + ("@latest" if which == "latest" else ""))
-    if target_return is not None and not match_name(text):
+    if target_return is not None and not named:
         name += f"#target={target_return:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=str(Path(workdir).absolute()), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return)
-
-
-def match_name(text: str) -> bool:
-    """Whether a controller string names itself (NAME=...)."""
-    return re.match(rf"[^=]*=(?:{'|'.join(WORKDIR_CONTROLLERS)}):", text.strip()) is not None
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
@@ -450,15 +446,16 @@ def run_job(job: EpisodeJob) -> dict:
     steers = (perturbation(job.seed, protocol.perturb_max_steps)
               if job.perturb and spec.perturbable else None)
     frames = [] if job.video_path else None
+    target_return = spec.effective_target_return(protocol)
     record = play_episode(env, driver, seed=job.seed, steer_perturbation=steers,
-                          target_return=spec.effective_target_return(protocol), frames=frames,
+                          target_return=target_return, frames=frames,
                           progress=_WORKER["queue"].put)
     record = {"controller": spec.name, "kind": spec.kind,
               "run": UNPERTURBED if job.run is None else job.run,
               "perturbed": bool(job.perturb and spec.perturbable), **record,
               "checkpoint_step": spec.checkpoint_step, "rendered": job.render}
     if spec.kind == "dt":
-        record["target_return"] = spec.effective_target_return(protocol)
+        record["target_return"] = target_return
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path

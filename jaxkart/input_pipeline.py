@@ -176,6 +176,7 @@ class _LazyEpisodes:
     def __init__(self, episodes: Sequence[EpisodeRef]):
         self.episodes = list(episodes)
         self._open: dict[int, episode_store.Episode] = {}
+        self._tables: dict[str, np.ndarray] = {}  # embedding tables read from a directory
 
     def __getstate__(self):
         return {"episodes": self.episodes}
@@ -224,10 +225,10 @@ class SequenceSource(_LazyEpisodes):
             return "images", self.episode(index).images[start:stop]
         key = self.episodes[index].key
         if isinstance(self.embeddings, str):  # opened once per episode, memory-mapped
-            tables = self.__dict__.setdefault("_tables", {})
-            if key not in tables:
-                tables[key] = episode_store.open_memmap(os.path.join(self.embeddings, f"{key}.npy"))
-            table = tables[key]
+            if key not in self._tables:
+                self._tables[key] = episode_store.open_memmap(
+                    os.path.join(self.embeddings, f"{key}.npy"))
+            table = self._tables[key]
         else:
             table = self.embeddings[key]
         return "image_embeddings", np.asarray(table[start:stop], np.float32)

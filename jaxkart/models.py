@@ -36,7 +36,7 @@ from jaxkart import conv as conv_lib
 ACTION_NAMES = ("steer", "acceleration", "drift", "brake")  # order of `actions` [..., 4]
 # Logits of masked attention pairs: finite, so a query with no valid key gives no NaN, and
 # exp(-1e9 - max) is exactly 0 in float32, so masked keys contribute exactly nothing.
-_MASKED_LOGIT = -1e9
+_MASKED_LOGIT = attention_lib.MASKED_LOGIT  # -1e9
 
 
 def default_model_config() -> ml_collections.ConfigDict:

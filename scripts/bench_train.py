@@ -100,9 +100,9 @@ def main():
                 or [{}])
     results = []
     for mode in args.modes.split(","):
-        # The frozen encoder runs no convolution in the train step: one impl is enough.
-        chosen = [v for v in variants if "conv_impl" not in v] or [{}] if mode == "frozen" \
-            else variants
+        chosen = variants
+        if mode == "frozen":  # no convolution in the frozen train step: drop conv variants
+            chosen = [v for v in variants if "conv_impl" not in v] or [{}]
         for result in bench(mode == "frozen", args.batch, args.time, args.repeats,
                             tuple(chosen)):
             print(f"{result['encoder']:>28} [conv {result['conv_impl']}, attention block "

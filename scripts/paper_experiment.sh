@@ -87,36 +87,29 @@ stage_nodrift() {  # steer only, on the no-drift set
   $PY train.py --config configs/nodrift.py --workdir "$R/nodrift" --config.data.store="$NODRIFT" \
     --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
-stage_drift() {  # NoDrift's best checkpoint trained on all data, steer + drift
-  $PY train.py --config configs/drift.py --workdir "$R/drift" \
-    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}"
+drift() {  # drift WORKDIR INIT [overrides...]: a DriftModel on all data, from INIT's best
+  local workdir="$1" init="$2"; shift 2
+  $PY train.py --config configs/drift.py --workdir "$R/$workdir" \
+    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/$init" "${DT[@]}" "$@"
 }
+stage_drift() { drift drift nodrift; }  # NoDrift's best trained on all data, steer + drift
 stage_full() {  # steer + acceleration + drift, from the autoencoder, the paper's data
   $PY train.py --config configs/full.py --workdir "$R/full" --config.data.store="$PAPER" \
     --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
-# The same two variants trained longer (JAXKART_DT_LONG_STEPS), the later flag wins.
-stage_drift_long() {
-  $PY train.py --config configs/drift.py --workdir "$R/drift_long" \
-    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}" \
-    --config.train.steps="$DT_LONG_STEPS"
-}
+# Variants trained longer or with more context (a later flag overrides an earlier one).
+stage_drift_long() { drift drift_long nodrift --config.train.steps="$DT_LONG_STEPS"; }
 stage_drift_xl() {
-  $PY train.py --config configs/drift.py --workdir "$R/drift_xl" \
-    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}" \
-    --config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500 \
+  drift drift_xl nodrift --config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500 \
     --config.train.checkpoint_every=500
 }
 stage_drift_k60() {  # drift_long with 60-step windows (3x the context)
-  $PY train.py --config configs/drift.py --workdir "$R/drift_k60" \
-    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/nodrift" "${DT[@]}" \
-    --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS"
+  drift drift_k60 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS"
 }
 stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
-  $PY train.py --config configs/drift.py --workdir "$R/drift_k60_ft" \
-    --config.data.store="$PAPER,$NODRIFT" --config.init_from="$R/drift_k60" "${DT[@]}" \
-    --config.model.context_length=60 --config.optim.learning_rate=1e-4 \
-    --config.optim.warmup_steps=50 --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
+  drift drift_k60_ft drift_k60 --config.model.context_length=60 \
+    --config.optim.learning_rate=1e-4 --config.optim.warmup_steps=50 \
+    --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
 }
 stage_full_long() {
   $PY train.py --config configs/full.py --workdir "$R/full_long" --config.data.store="$PAPER" \
