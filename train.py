@@ -6,6 +6,7 @@
 
 Rerunning the same command resumes from the workdir's latest checkpoint. Any config field can
 be overridden: --config.train.steps=1000, --config.model.frozen_encoder=True, ...
+It restarts itself once with tcmalloc preloaded (jaxkart.malloc; JAXKART_MALLOC=system: not).
 """
 
 import ast
@@ -47,7 +48,9 @@ def main(argv):
     logging.getLogger("absl").addFilter(
         lambda record: record.levelno >= logging.WARNING or "orbax" not in record.pathname)
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
-    from jaxkart import training
+    from jaxkart import malloc, training
+
+    logging.info("memory allocator: %s", malloc.loaded())
 
     try:
         config = FLAGS.config
@@ -61,4 +64,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    from jaxkart import malloc
+
+    malloc.reexec_with_tcmalloc()  # 1.3x faster steps (README, "Performance"); JAXKART_MALLOC=system
     app.run(main, flags_parser=parse_flags)

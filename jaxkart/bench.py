@@ -4,6 +4,7 @@
     python -m jaxkart.bench --short                # every part at a tiny size (CI: ~2 min)
     python -m jaxkart.bench --parts train,torch    # only some parts
     python -m jaxkart.bench --out bench.json --batch 1 --time 600
+    python -m jaxkart.bench --malloc tcmalloc      # every part's process preloads tcmalloc
 
 Parts (each runs in its own fresh process, one after the other, so that they do not share
 thread pools or caches):
@@ -37,6 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from jaxkart import malloc
 from jaxkart.policy import with_policy_xla_flags
 
 PARTS = ("train", "torch", "flops", "policy", "game")
@@ -341,7 +343,7 @@ PART_FUNCTIONS = {"train": part_train, "torch": part_torch, "flops": part_flops,
 
 def run_part(name: str, s: dict) -> dict:
     """Runs one part in a fresh Python process; returns its result (or raises)."""
-    env = dict(os.environ)
+    env = malloc.child_env(os.environ, s.get("malloc", "system"))
     if name == "policy":
         env["XLA_FLAGS"] = with_policy_xla_flags(env.get("XLA_FLAGS"))
     root = Path(__file__).resolve().parent.parent
@@ -452,7 +454,8 @@ def format_table(result: dict) -> str:
                  f"{', torch ' + m['torch'] if m.get('torch') else ''}; "
                  f"load average at start {m['load_average_1m_start']:.1f}.")
     lines.append(f"Model: {s['model']}-sized; train step batch {s['batch']} x {s['time']} steps "
-                 f"(whole-episode context), median of {s['repeats']} timed steps.")
+                 f"(whole-episode context), median of {s['repeats']} timed steps; memory "
+                 f"allocator of every part: {s.get('malloc', 'system')}.")
     lines.append("")
     train, torch_ = result.get("train"), result.get("torch")
     if train or torch_:
@@ -509,6 +512,9 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, help="train step: episodes per batch")
     parser.add_argument("--time", type=int, help="train step: steps per episode (context)")
     parser.add_argument("--repeats", type=int, help="train step: timed steps")
+    parser.add_argument("--malloc", default="system",
+                        help=f"{' or '.join(malloc.ALLOCATORS)}: the memory allocator of every "
+                        "part's process (tcmalloc: preloaded; the same for jaxkart and PyTorch)")
     parser.add_argument("--_part", help=argparse.SUPPRESS)
     parser.add_argument("--_settings", help=argparse.SUPPRESS)
     parser.add_argument("--_part_out", help=argparse.SUPPRESS)
@@ -516,6 +522,7 @@ def main(argv=None) -> int:
 
     if args._part:  # a child process: run one part, write its JSON
         result = PART_FUNCTIONS[args._part](json.loads(args._settings))
+        result["malloc"] = malloc.loaded()
         Path(args._part_out).write_text(json.dumps(result))
         return 0
 
@@ -533,6 +540,15 @@ def main(argv=None) -> int:
         print(f"error: --out {out} is a directory; give a file name", file=sys.stderr)
         return 2
     s = settings(args.short, args.batch, args.time, args.repeats)
+    s["malloc"] = args.malloc
+    if args.malloc not in malloc.ALLOCATORS:
+        print(f"error: --malloc must be one of {', '.join(malloc.ALLOCATORS)}, not "
+              f"{args.malloc!r}", file=sys.stderr)
+        return 2
+    if args.malloc == "tcmalloc" and malloc.tcmalloc_path() is None:
+        print("error: --malloc tcmalloc: tcmalloc is not installed; apt-get install "
+              "libtcmalloc-minimal4 (scripts/setup.sh does)", file=sys.stderr)
+        return 2
     result = {"command": " ".join(["python -m jaxkart.bench", *(argv or sys.argv[1:])]),
               "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "short": args.short,
               "settings": s, "machine": machine_info()}

@@ -5,11 +5,11 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
-# (8000: drift_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# (8000: drift_xl, drift_k60_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -106,6 +106,25 @@ stage_drift_xl() {
 stage_drift_k60() {  # drift_long with 60-step windows (3x the context)
   drift drift_k60 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS"
 }
+stage_drift_k60_xl() {  # drift_k60 trained as long as drift_xl
+  drift drift_k60_xl nodrift --config.model.context_length=60 \
+    --config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500 \
+    --config.train.checkpoint_every=500
+}
+stage_drift_k60_s1() {  # drift_k60 again with another seed (initialisation of the new heads,
+  # dropout, training order): how far apart two runs of one recipe land
+  drift drift_k60_s1 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS" \
+    --config.seed=1 --config.data.shuffle_seed=1
+}
+stage_drift_k60_top50() {  # drift_k60 on the better half of the training episodes by return
+  drift drift_k60_top50 nodrift --config.model.context_length=60 \
+    --config.train.steps="$DT_LONG_STEPS" --config.data.top_fraction=0.5
+}
+stage_drift_k60_rtg10() {  # drift_k60 with returns-to-go divided by 10, not 100: two laps 10
+  # steps apart differ by ~10 in return, 0.1 input units at scale 100, 1.0 at scale 10
+  drift drift_k60_rtg10 nodrift --config.model.context_length=60 \
+    --config.train.steps="$DT_LONG_STEPS" --config.model.rtg_scale=10
+}
 stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
   drift drift_k60_ft drift_k60 --config.model.context_length=60 \
     --config.optim.learning_rate=1e-4 --config.optim.warmup_steps=50 \
@@ -134,7 +153,9 @@ DriftModel_long_t285=dt:$R/drift_long#target=285,DriftModel_long_t350=dt:$R/drif
 FullModel_long_t285=dt:$R/full_long#target=285,\
 DriftModel_long_t275=dt:$R/drift_long#target=275,DriftModel_xl=dt:$R/drift_xl#target=285,\
 DriftModel_xl_t275=dt:$R/drift_xl#target=275,DriftModel_k60=dt:$R/drift_k60#target=285,\
-DriftModel_k60_ft=dt:$R/drift_k60_ft#target=285"
+DriftModel_k60_ft=dt:$R/drift_k60_ft#target=285,\
+DriftModel_k60_t280=dt:$R/drift_k60#target=280,DriftModel_k60_t290=dt:$R/drift_k60#target=290,\
+DriftModel_k60_t300=dt:$R/drift_k60#target=300"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -144,7 +165,7 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
     "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
-      full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top25; do
+      full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -155,10 +176,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_ft bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)" >&2
     exit 2
   fi
 done

@@ -12,6 +12,7 @@ APT_PACKAGES=(
   "supertuxkart-data=1.4+dfsg-2"  # the SuperTuxKart 1.4 assets matching pysupertuxkart2 0.4.0
   ffmpeg                      # MP4 videos of evaluation runs
   procps                      # pgrep, used by the collection tests
+  libtcmalloc-minimal4        # tcmalloc, preloaded by training and benchmarks (jaxkart.malloc)
 )
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do

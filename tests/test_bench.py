@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxkart import bench, policy
+from jaxkart import bench, malloc, policy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +33,8 @@ def test_check_complete_finds_missing_and_bad_fields():
 def test_bad_arguments_fail_with_one_line(tmp_path):
     for args, message in ((["--parts", "train,nope"], "unknown part"),
                           (["--repeats", "0"], "--repeats must be >= 1"),
-                          (["--out", str(tmp_path)], "is a directory")):
+                          (["--out", str(tmp_path)], "is a directory"),
+                          (["--malloc", "jemalloc"], "--malloc must be one of")):
         proc = subprocess.run([sys.executable, "-m", "jaxkart.bench", *args], cwd=ROOT,
                               capture_output=True, text=True, check=False)
         assert proc.returncode == 2, proc.stderr
@@ -57,3 +58,29 @@ def test_short_mode_runs_every_part_and_writes_complete_json(tmp_path):
     for mode in ("trained", "frozen"):
         assert result["derived"]["jax_over_torch"][mode] > 0
     assert "| train step |" in proc.stdout and "| game over whole laps |" in proc.stdout
+
+
+def test_child_env_preloads_tcmalloc_once_and_keeps_other_preloads():
+    assert malloc.child_env({"A": "1"}, "system") == {"A": "1"}
+    with pytest.raises(ValueError, match="allocator must be one of"):
+        malloc.child_env({}, "jemalloc")
+    path = malloc.tcmalloc_path()
+    assert path is not None, "scripts/setup.sh installs libtcmalloc-minimal4"
+    env = malloc.child_env({"LD_PRELOAD": "/x/libother.so"}, "tcmalloc")
+    assert env["LD_PRELOAD"] == f"{path}:/x/libother.so"
+    assert malloc.child_env(env, "tcmalloc")["LD_PRELOAD"] == env["LD_PRELOAD"]
+
+
+@pytest.mark.slow
+def test_malloc_option_reaches_the_part_processes(tmp_path):
+    out = tmp_path / "bench.json"
+    for allocator in ("tcmalloc", "system"):
+        proc = subprocess.run([sys.executable, "-m", "jaxkart.bench", "--short", "--parts",
+                               "flops", "--malloc", allocator, "--out", str(out)],
+                              cwd=ROOT, capture_output=True, text=True, check=False,
+                              timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        result = json.loads(out.read_text())
+        assert result["settings"]["malloc"] == allocator
+        assert result["flops"]["malloc"] == allocator  # what the child process had mapped
+        assert f"allocator of every part: {allocator}" in proc.stdout

@@ -334,6 +334,7 @@ def test_train_py_autoencoder_then_dt_from_it(store, tmp_path):
                     "--config.data.batch_size=4", *tiny)
     assert run.returncode == 0, run.stderr[-3000:]
     assert (ae / "best").is_dir() and (ae / metrics_lib.METRICS_FILE).exists()
+    assert "memory allocator: tcmalloc" in run.stderr  # train.py restarted itself with it
 
     dt = tmp_path / "dt"
     dt_args = ["--config", "configs/full.py:runlocal", "--workdir", str(dt),
