@@ -5,7 +5,7 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
@@ -116,10 +116,6 @@ stage_drift_k60_s1() {  # drift_k60 again with another seed (initialisation of t
   drift drift_k60_s1 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS" \
     --config.seed=1 --config.data.shuffle_seed=1
 }
-stage_drift_k60_top50() {  # drift_k60 on the better half of the training episodes by return
-  drift drift_k60_top50 nodrift --config.model.context_length=60 \
-    --config.train.steps="$DT_LONG_STEPS" --config.data.top_fraction=0.5
-}
 stage_drift_k60_rtg10() {  # drift_k60 with returns-to-go divided by 10, not 100: two laps 10
   # steps apart differ by ~10 in return, 0.1 input units at scale 100, 1.0 at scale 10
   drift drift_k60_rtg10 nodrift --config.model.context_length=60 \
@@ -155,7 +151,9 @@ DriftModel_long_t275=dt:$R/drift_long#target=275,DriftModel_xl=dt:$R/drift_xl#ta
 DriftModel_xl_t275=dt:$R/drift_xl#target=275,DriftModel_k60=dt:$R/drift_k60#target=285,\
 DriftModel_k60_ft=dt:$R/drift_k60_ft#target=285,\
 DriftModel_k60_t280=dt:$R/drift_k60#target=280,DriftModel_k60_t290=dt:$R/drift_k60#target=290,\
-DriftModel_k60_t300=dt:$R/drift_k60#target=300"
+DriftModel_k60_t300=dt:$R/drift_k60#target=300,\
+DriftModel_k60_xl=dt:$R/drift_k60_xl#target=285,DriftModel_k60_s1=dt:$R/drift_k60_s1#target=285,\
+DriftModel_k60_rtg10=dt:$R/drift_k60_rtg10#target=285"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -165,7 +163,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
     "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
-      full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top25; do
+      full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 \
+      drift_k60_rtg10 drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -176,10 +175,10 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 }
 
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_top50 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)" >&2
     exit 2
   fi
 done
