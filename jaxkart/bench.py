@@ -541,13 +541,11 @@ def main(argv=None) -> int:
         return 2
     s = settings(args.short, args.batch, args.time, args.repeats)
     s["malloc"] = args.malloc
-    if args.malloc not in malloc.ALLOCATORS:
-        print(f"error: --malloc must be one of {', '.join(malloc.ALLOCATORS)}, not "
-              f"{args.malloc!r}", file=sys.stderr)
-        return 2
-    if args.malloc == "tcmalloc" and malloc.tcmalloc_path() is None:
-        print("error: --malloc tcmalloc: tcmalloc is not installed; apt-get install "
-              "libtcmalloc-minimal4 (scripts/setup.sh does)", file=sys.stderr)
+    try:  # the parts' environment is built the same way (run_part)
+        malloc.check(args.malloc, "--malloc")
+        malloc.child_env(os.environ, args.malloc)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     result = {"command": " ".join(["python -m jaxkart.bench", *(argv or sys.argv[1:])]),
               "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "short": args.short,

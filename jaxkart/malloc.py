@@ -1,10 +1,10 @@
-"""The memory allocator of a benchmark's or a training's child processes.
+"""The memory allocator of training processes and of the benchmark's part processes.
 
 XLA CPU allocates every intermediate buffer of a step afresh with the C library's
 `posix_memalign`. glibc serves large blocks with mmap and gives them back with munmap, so each
 step page-faults all of its large intermediates anew; tcmalloc keeps the pages (measured: the
 README's "Performance"). It must be preloaded before the process starts (LD_PRELOAD), so it is
-chosen for child processes.
+chosen for a child process or by restarting this one (`reexec_with_tcmalloc`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,13 @@ ALLOCATORS = ("system", "tcmalloc")
 TCMALLOC_PATHS = ("/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4",
                   "/usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4",
                   "/usr/lib/libtcmalloc_minimal.so.4")
+_REEXEC = "JAXKART_MALLOC_REEXEC"  # set in a restarted process: it never restarts again
+
+
+def check(allocator: str, what: str = "allocator") -> None:
+    """Raises ValueError("<what> must be one of system, tcmalloc, not ...") for a bad name."""
+    if allocator not in ALLOCATORS:
+        raise ValueError(f"{what} must be one of {', '.join(ALLOCATORS)}, not {allocator!r}")
 
 
 def tcmalloc_path() -> str | None:
@@ -27,8 +34,7 @@ def tcmalloc_path() -> str | None:
 
 def child_env(env: dict, allocator: str) -> dict:
     """A copy of `env` whose processes use `allocator` ("system": as `env` has it)."""
-    if allocator not in ALLOCATORS:
-        raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
+    check(allocator)
     env = dict(env)
     if allocator == "tcmalloc":
         path = tcmalloc_path()
@@ -58,8 +64,10 @@ def reexec_with_tcmalloc() -> None:
     with the system allocator and says so on stderr. Returns only if no restart is needed.
     """
     wanted = os.environ.get("JAXKART_MALLOC", "tcmalloc")
-    if wanted not in ALLOCATORS:
-        sys.exit(f"error: JAXKART_MALLOC must be one of {', '.join(ALLOCATORS)}, not {wanted!r}")
+    try:
+        check(wanted, "JAXKART_MALLOC")
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     if wanted == "system" or loaded() == "tcmalloc" or os.environ.get(_REEXEC):
         return
     if tcmalloc_path() is None:
@@ -69,6 +77,3 @@ def reexec_with_tcmalloc() -> None:
     env = child_env(os.environ, "tcmalloc")
     env[_REEXEC] = "1"  # one restart at most, even if the preload did not take
     os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)  # interpreter flags too
-
-
-_REEXEC = "JAXKART_MALLOC_REEXEC"

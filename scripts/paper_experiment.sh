@@ -98,33 +98,25 @@ stage_full() {  # steer + acceleration + drift, from the autoencoder, the paper'
     --config.init_encoder_from="$ENCODER" "${DT[@]}"
 }
 # Variants trained longer or with more context (a later flag overrides an earlier one).
-stage_drift_long() { drift drift_long nodrift --config.train.steps="$DT_LONG_STEPS"; }
-stage_drift_xl() {
-  drift drift_xl nodrift --config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500 \
-    --config.train.checkpoint_every=500
-}
-stage_drift_k60() {  # drift_long with 60-step windows (3x the context)
-  drift drift_k60 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS"
-}
-stage_drift_k60_xl() {  # drift_k60 trained as long as drift_xl
-  drift drift_k60_xl nodrift --config.model.context_length=60 \
-    --config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500 \
-    --config.train.checkpoint_every=500
-}
+LONG=(--config.train.steps="$DT_LONG_STEPS")
+XL=(--config.train.steps="$DT_XL_STEPS" --config.train.eval_every=500
+    --config.train.checkpoint_every=500)
+K60=(--config.model.context_length=60)  # 60-step windows (3x the context)
+stage_drift_long() { drift drift_long nodrift "${LONG[@]}"; }
+stage_drift_xl() { drift drift_xl nodrift "${XL[@]}"; }
+stage_drift_k60() { drift drift_k60 nodrift "${K60[@]}" "${LONG[@]}"; }
+stage_drift_k60_xl() { drift drift_k60_xl nodrift "${K60[@]}" "${XL[@]}"; }
 stage_drift_k60_s1() {  # drift_k60 again with another seed (initialisation of the new heads,
   # dropout, training order): how far apart two runs of one recipe land
-  drift drift_k60_s1 nodrift --config.model.context_length=60 --config.train.steps="$DT_LONG_STEPS" \
-    --config.seed=1 --config.data.shuffle_seed=1
+  drift drift_k60_s1 nodrift "${K60[@]}" "${LONG[@]}" --config.seed=1 --config.data.shuffle_seed=1
 }
 stage_drift_k60_rtg10() {  # drift_k60 with returns-to-go divided by 10, not 100: two laps 10
   # steps apart differ by ~10 in return, 0.1 input units at scale 100, 1.0 at scale 10
-  drift drift_k60_rtg10 nodrift --config.model.context_length=60 \
-    --config.train.steps="$DT_LONG_STEPS" --config.model.rtg_scale=10
+  drift drift_k60_rtg10 nodrift "${K60[@]}" "${LONG[@]}" --config.model.rtg_scale=10
 }
 stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
-  drift drift_k60_ft drift_k60 --config.model.context_length=60 \
-    --config.optim.learning_rate=1e-4 --config.optim.warmup_steps=50 \
-    --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
+  drift drift_k60_ft drift_k60 "${K60[@]}" --config.optim.learning_rate=1e-4 \
+    --config.optim.warmup_steps=50 --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
 }
 stage_full_long() {
   $PY train.py --config configs/full.py --workdir "$R/full_long" --config.data.store="$PAPER" \
@@ -174,11 +166,14 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   echo "results: $RESULTS"
 }
 
+ALL_STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
+  full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
+  drift_k60_ft bc bc_top eval results)
 STAGES=("$@")
-[ "${#STAGES[@]}" -gt 0 ] || STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)
+[ "${#STAGES[@]}" -gt 0 ] || STAGES=("${ALL_STAGES[@]}")
 for stage in "${STAGES[@]}"; do
   if ! declare -F "stage_$stage" >/dev/null; then
-    echo "paper_experiment.sh: error: unknown stage '$stage' (collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results)" >&2
+    echo "paper_experiment.sh: error: unknown stage '$stage' (${ALL_STAGES[*]})" >&2
     exit 2
   fi
 done
