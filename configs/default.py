@@ -44,6 +44,9 @@ def get_config(arg=None):
     config.data.split_seed = 0  # seed of the episode-level train/validation split
     config.data.top_fraction = 1.0  # keep only this best fraction of the TRAINING episodes by
     # return (top-% behaviour cloning; 1: all); validation keeps its episodes
+    config.data.upweight_fraction = 0.0  # with data.upweight > 1: the training windows of this
+    config.data.upweight = 1  # best fraction of the (kept) training episodes by return appear
+    # `upweight` times per epoch, the others once (a data mix that keeps every episode)
     config.data.shuffle_seed = 0  # seed of the training order (reshuffled every epoch)
     config.data.window = "sliding"  # "episode": whole episodes padded to model.context_length;
     # "sliding": every K = model.context_length step window (the original DT's)

@@ -33,6 +33,10 @@ The output directory holds::
     runs.csv, summary.json, results.md, median_steps.png, median_return.png
     videos/<controller>.mp4   with --video: run 0 of each controller
 
+results.md (and summary.json) also pair every controller with the coaches run by run: same seed,
+same start perturbation, so the comparison is paired (faster / tied / slower runs, the median
+difference, and an exact sign test), which two medians of 20 runs each cannot show.
+
 Rerunning the same command runs only the missing runs (finished ones are kept as they are) and
 rebuilds the summary from all finished runs. A different protocol is refused.
 """
@@ -42,6 +46,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import multiprocessing as mp
 import os
 import re
@@ -735,6 +740,54 @@ def summarize(run_records) -> list[dict]:
     return rows
 
 
+# The references of the paired comparison: the coaches, whose runs are perturbed like a DT's.
+PAIRED_REFERENCES = ("coach", "coach_drift")
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Two-sided exact sign test (ties dropped): P(a split at least this uneven | p = 1/2)."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1))
+    return min(1.0, 2.0 * tail / 2.0 ** n)
+
+
+def paired(run_records, references=PAIRED_REFERENCES) -> list[dict]:
+    """Each controller against each reference present, run by run (same seed and perturbation)::
+
+        {"controller", "reference", "pairs", "faster", "tied", "slower",
+         "median_difference", "mean_difference", "sign_test_p"}
+
+    difference = the controller's steps - the reference's on the same run. A reference is a
+    built-in coach (its kind is its name); only runs that both played perturbed (or both not)
+    with the same seed pair up, so the unperturbable game AI pairs with nothing.
+    """
+    by_controller: dict[str, dict[int, dict]] = {}
+    for record in run_records:
+        by_controller.setdefault(record["controller"], {})[record["run"]] = record
+    rows = []
+    for reference in references:
+        ref_runs = by_controller.get(reference)
+        if ref_runs is None or next(iter(ref_runs.values())).get("kind") != reference:
+            continue
+        for name, runs in by_controller.items():
+            if name == reference:
+                continue
+            diffs = [runs[r]["steps"] - ref["steps"] for r, ref in ref_runs.items()
+                     if r in runs and runs[r].get("seed") == ref.get("seed")
+                     and bool(runs[r].get("perturbed")) == bool(ref.get("perturbed"))]
+            if not diffs:
+                continue
+            faster, slower = sum(d < 0 for d in diffs), sum(d > 0 for d in diffs)
+            rows.append({"controller": name, "reference": reference, "pairs": len(diffs),
+                         "faster": faster, "tied": len(diffs) - faster - slower,
+                         "slower": slower, "median_difference": float(np.median(diffs)),
+                         "mean_difference": float(np.mean(diffs)),
+                         "sign_test_p": sign_test_p(faster, slower)})
+    return rows
+
+
 def _fmt(value, digits=2) -> str:
     if value is None:
         return "-"
@@ -762,8 +815,9 @@ def protocol_lines(protocol: Protocol, runs: int) -> list[str]:
 
 
 def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protocol,
-                    runs: int) -> str:
-    """The results as Markdown: steps (Table 7), returns, and the unperturbed lap."""
+                    runs: int, pairs: list[dict] | None = None) -> str:
+    """The results as Markdown: steps (Table 7), returns, each controller against the coaches
+    run by run (`paired`), and the unperturbed lap."""
     out = [f"# Evaluation on {protocol.track}", ""]
     out += [f"{line}  " for line in protocol_lines(protocol, runs)] + [""]
     out += ["## Steps (Table 7)", "",
@@ -787,6 +841,18 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
         r = row["return"]
         out.append(f"| {row['controller']} | " + " | ".join(_fmt(r[k]) for k in STAT_NAMES)
                    + " |")
+    if pairs:
+        out += ["", "## Paired with the coaches (same seed and start perturbation)", "",
+                "Steps of the controller minus the coach's on the same run. Faster / tied / "
+                "slower count runs; p: two-sided exact sign test over the untied runs.", "",
+                "| Controller | Reference | Runs | Faster | Tied | Slower | Median difference "
+                "| Mean difference | p |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for pair in pairs:
+            out.append(f"| {pair['controller']} | {pair['reference']} | {pair['pairs']} | "
+                       f"{pair['faster']} | {pair['tied']} | {pair['slower']} | "
+                       f"{_fmt(pair['median_difference'], 1)} | "
+                       f"{_fmt(pair['mean_difference'], 2)} | {pair['sign_test_p']:.3g} |")
     title = (f"## Unperturbed lap (seed {protocol.base_seed}, no perturbation)"
              + ("" if protocol.perturb else ": run 0 above"))
     out += ["", title, "", "| Controller | Steps | Return | Finished | Rescues |",
@@ -797,8 +863,9 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
     return "\n".join(out) + "\n"
 
 
-def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int) -> str:
-    text = markdown_tables(rows, unperturbed, protocol, runs)
+def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int,
+                   pairs: list[dict] | None = None) -> str:
+    text = markdown_tables(rows, unperturbed, protocol, runs, pairs)
     _write_bytes_atomic(Path(path), text.encode())
     return text
 
@@ -868,15 +935,16 @@ def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
     """Writes runs.csv, summary.json, results.md and the two plots; returns the summary."""
     out = Path(out)
     rows = summarize(run_records)
+    pairs = paired(run_records)
     write_runs_csv(out / "runs.csv", list(run_records) + [
         r for r in unperturbed if r.get("run") == UNPERTURBED])
-    markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs)
+    markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs, pairs)
     plot_bars(rows, "steps", out / "median_steps.png", "steps (lower is faster)",
               f"median steps, {runs} runs on {protocol.track} (whiskers: min, max)")
     plot_bars(rows, "return", out / "median_return.png", "return",
               f"median return, {runs} runs on {protocol.track} (whiskers: min, max)")
     summary = {"protocol": protocol.to_dict(), "runs_per_controller": runs,
-               "controllers": controllers or {}, "table": rows,
+               "controllers": controllers or {}, "table": rows, "paired": pairs,
                "unperturbed": [{k: r[k] for k in ("controller", "seed", "steps", "return",
                                                   "finished", "rescues")}
                                for r in unperturbed],

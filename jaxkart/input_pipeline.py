@@ -349,6 +349,22 @@ def top_by_return(episodes: Sequence[EpisodeRef], fraction: float) -> list[Episo
     return [e for e in episodes if (e.store, e.name) in keep]
 
 
+def upweighted_windows(episodes: Sequence[EpisodeRef], windows: Sequence[tuple[int, int, int]],
+                       fraction: float, weight: int) -> list[tuple[int, int, int]]:
+    """`windows` (episode index, start, stop) with those of the best `fraction` of `episodes`
+    by return (`top_by_return`) repeated `weight` times in all; the others appear once."""
+    if isinstance(weight, bool) or not isinstance(weight, int) or weight < 1:
+        raise DataError(f"data.upweight must be an integer >= 1, not {weight!r}")
+    if not 0.0 <= fraction <= 1.0:
+        raise DataError(f"data.upweight_fraction must be in [0, 1], not {fraction!r}")
+    if weight == 1 or fraction == 0.0:
+        return list(windows)
+    best = {(e.store, e.name) for e in top_by_return(episodes, fraction)}
+    best_index = {i for i, e in enumerate(episodes) if (e.store, e.name) in best}
+    extra = [w for w in windows if w[0] in best_index]
+    return list(windows) + extra * (weight - 1)
+
+
 def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
     """The config's episodes (data.store, data.episode_filter) split by data.split_seed.
 
@@ -393,6 +409,9 @@ def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = No
         val_windows = tiled_windows(val_episodes, length)
     else:
         raise DataError(f"data.window must be episode or sliding, not {config.data.window!r}")
+    train_windows = upweighted_windows(train_episodes, train_windows,
+                                       config.data.get("upweight_fraction", 0.0),
+                                       config.data.get("upweight", 1))
     if max_steps > config.model.max_timestep:
         raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")

@@ -5,15 +5,19 @@
 #   bash scripts/paper_experiment.sh                 # every stage, in order
 #   bash scripts/paper_experiment.sh full bc eval    # only these stages
 #
-# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10 drift_k60_ft bc bc_top eval results
+# Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
+# full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
+# drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_ft bc bc_top eval
+# results.
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
-# (8000: drift_xl, drift_k60_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# (8000: drift_xl, drift_k60_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_DT_E2E_STEPS
+# (800: drift_k60_e2e), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=.venv/bin/python
+PY="${JAXKART_PY:-.venv/bin/python}"  # JAXKART_PY=echo prints the commands, runs nothing
 R="${JAXKART_PAPER_RUNS:-runs/paper}"
 PAPER=data/lighthouse_paper
 NODRIFT=data/lighthouse_nodrift
@@ -114,6 +118,26 @@ stage_drift_k60_rtg10() {  # drift_k60 with returns-to-go divided by 10, not 100
   # steps apart differ by ~10 in return, 0.1 input units at scale 100, 1.0 at scale 10
   drift drift_k60_rtg10 nodrift "${K60[@]}" "${LONG[@]}" --config.model.rtg_scale=10
 }
+# Data mix: drift_k60's recipe on only the best 10 % of the training episodes by return (24
+# episodes, all with drift, median 603 steps (597-605), every one faster than the noiseless
+# coaches; the validation split is unchanged). Evaluated at its last checkpoint (@latest, step
+# 3000, where every other K=60 run's best was): the validation split keeps the no-drift
+# episodes, so its drift loss rises as the run learns the top episodes' drifting, and "best"
+# would pick a barely trained step.
+stage_drift_k60_top10() {
+  drift drift_k60_top10 nodrift "${K60[@]}" "${LONG[@]}" --config.data.top_fraction=0.1
+}
+MIX=(--config.data.upweight_fraction=0.25 --config.data.upweight=4)  # every episode kept, the
+# best 25 % by return sampled 4x as often (57 % of the windows)
+stage_drift_k60_mix() { drift drift_k60_mix nodrift "${K60[@]}" "${LONG[@]}" "${MIX[@]}"; }
+E2E=(--config.model.frozen_encoder=False --config.data.batch_size=8
+     --config.optim.learning_rate=1e-4 --config.optim.warmup_steps=50
+     --config.train.steps="${JAXKART_DT_E2E_STEPS:-800}")
+# drift_k60's best with its image encoder trained end to end (the paper's way), 8 windows per
+# step (each takes ~5x as long as a frozen 32-window step here), lr 1e-4; then the same on the
+# data mix
+stage_drift_k60_e2e() { drift drift_k60_e2e drift_k60 "${K60[@]}" "${E2E[@]}"; }
+stage_drift_k60_e2e_mix() { drift drift_k60_e2e_mix drift_k60 "${K60[@]}" "${E2E[@]}" "${MIX[@]}"; }
 stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
   drift drift_k60_ft drift_k60 "${K60[@]}" --config.optim.learning_rate=1e-4 \
     --config.optim.warmup_steps=50 --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
@@ -145,7 +169,11 @@ DriftModel_k60_ft=dt:$R/drift_k60_ft#target=285,\
 DriftModel_k60_t280=dt:$R/drift_k60#target=280,DriftModel_k60_t290=dt:$R/drift_k60#target=290,\
 DriftModel_k60_t300=dt:$R/drift_k60#target=300,\
 DriftModel_k60_xl=dt:$R/drift_k60_xl#target=285,DriftModel_k60_s1=dt:$R/drift_k60_s1#target=285,\
-DriftModel_k60_rtg10=dt:$R/drift_k60_rtg10#target=285"
+DriftModel_k60_rtg10=dt:$R/drift_k60_rtg10#target=285,\
+DriftModel_k60_top10=dt:$R/drift_k60_top10@latest#target=285,\
+DriftModel_k60_mix=dt:$R/drift_k60_mix@latest#target=285,\
+DriftModel_k60_e2e=dt:$R/drift_k60_e2e#target=285,\
+DriftModel_k60_e2e_mix=dt:$R/drift_k60_e2e_mix#target=285"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -156,7 +184,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
     "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
       full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 \
-      drift_k60_rtg10 drift_k60_ft bc bc_top25; do
+      drift_k60_rtg10 drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix \
+      drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
       cp "$R/$run/config.json" "$RESULTS/config_$run.json"
@@ -168,7 +197,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 
 ALL_STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
   full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
-  drift_k60_ft bc bc_top eval results)
+  drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_ft bc bc_top eval
+  results)
 STAGES=("$@")
 [ "${#STAGES[@]}" -gt 0 ] || STAGES=("${ALL_STAGES[@]}")
 for stage in "${STAGES[@]}"; do

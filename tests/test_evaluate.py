@@ -214,7 +214,13 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
                              (record("ai", "unperturbed"), ai_unperturbed)):
         assert ({k: v for k, v in redone.items() if k not in timing}
                 == {k: v for k, v in original.items() if k not in timing})
-    assert (out / "results.md").read_text().count("| coach |") == 3
+    markdown = (out / "results.md").read_text()
+    for heading in ("## Steps", "## Returns", "## Unperturbed lap"):  # each run counted once
+        assert [r[0] for r in table_rows(markdown, heading)] == ["coach", "coach_drift", "ai"]
+    # the coaches pair with each other over both runs; the unperturbable AI with nothing
+    paired = table_rows(markdown, "## Paired with the coaches")
+    assert [(r[0], r[1], r[2]) for r in paired] == [("coach_drift", "coach", "2"),
+                                                    ("coach", "coach_drift", "2")]
 
     # A changed protocol is refused, nothing touched.
     everything = file_states(out)
@@ -326,3 +332,39 @@ def test_incompatible_checkpoints_are_refused(dt_workdir, monkeypatch):
     monkeypatch.setattr(checkpoints, "load_for_inference", lambda *a: (autoencoder, variables))
     with pytest.raises(ev.EvaluationError, match="not a Decision Transformer"):
         ev.check_dt(spec, ev.Protocol())
+
+
+def test_sign_test_matches_the_binomial_tail():
+    assert ev.sign_test_p(0, 0) == 1.0
+    assert ev.sign_test_p(5, 5) == 1.0
+    assert ev.sign_test_p(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert ev.sign_test_p(2, 10) == ev.sign_test_p(10, 2)
+    assert ev.sign_test_p(20, 0) == pytest.approx(2 / 2 ** 20)
+
+
+def test_paired_compares_run_by_run_with_the_coaches(tmp_path):
+    coach = [610, 608, 609, 607, 611]
+    dt = [608, 608, 612, 600, 605]  # faster, tied, slower, faster, faster
+    records = ([_record("coach", i, s, 0.0, True, 0) for i, s in enumerate(coach)]
+               + [dict(_record("dt", i, s, 0.0, True, 0), kind="dt") for i, s in enumerate(dt)]
+               # the AI is not perturbed: it pairs with nothing
+               + [dict(_record("ai", i, 650, 0.0, True, 0), kind="ai", perturbed=False)
+                  for i in range(5)])
+    rows = ev.paired(records)
+    assert [(r["controller"], r["reference"]) for r in rows] == [("dt", "coach")]
+    (row,) = rows
+    diffs = [d - c for d, c in zip(dt, coach, strict=True)]
+    assert (row["faster"], row["tied"], row["slower"], row["pairs"]) == (3, 1, 1, 5)
+    assert row["median_difference"] == statistics.median(diffs)
+    assert row["mean_difference"] == pytest.approx(statistics.mean(diffs))
+    assert row["sign_test_p"] == pytest.approx(ev.sign_test_p(3, 1))
+    # a DT named "coach" is not a reference; without a coach there is no comparison
+    renamed = [dict(r, kind="dt") if r["controller"] == "coach" else r for r in records]
+    assert ev.paired(renamed) == []
+    unperturbed = [dict(_record(n, 0, 600, 280.0, True, 0), run=ev.UNPERTURBED)
+                   for n in ("coach", "dt", "ai")]
+    summary = ev.write_results(tmp_path, records, unperturbed, ev.Protocol(), runs=5)
+    assert summary["paired"] == rows
+    table = table_rows((tmp_path / "results.md").read_text(), "## Paired with the coaches")
+    assert table == [["dt", "coach", "5", "3", "1", "1", "-2", "-2.40",
+                      f"{ev.sign_test_p(3, 1):.3g}"]]

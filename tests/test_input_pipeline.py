@@ -3,6 +3,8 @@ determinism by seed, worker processes and checkpointable iterator state."""
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 import pytest
 from conftest import write_synthetic_store
@@ -297,3 +299,32 @@ def test_top_fraction_keeps_the_best_training_episodes_by_return(store):
     config.data.top_fraction = 0.0
     with pytest.raises(input_pipeline.DataError, match="top_fraction"):
         input_pipeline.episode_splits(config)
+
+
+def test_upweight_repeats_the_best_episodes_windows_and_keeps_the_rest(store):
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.val_fraction = 0.2
+    config.model.context_length = 4
+    plain = input_pipeline.create_splits(config)
+    best = input_pipeline.top_by_return(plain.train_episodes, 0.5)  # 2 of 4 episodes
+    best_index = {i for i, e in enumerate(plain.train_episodes) if e in best}
+    config.data.upweight_fraction = 0.5
+    config.data.upweight = 3
+    mixed = input_pipeline.create_splits(config)
+    assert mixed.train_episodes == plain.train_episodes  # every episode is kept
+    assert mixed.val.windows == plain.val.windows  # validation is not weighted
+    counts = collections.Counter(mixed.train.windows)
+    assert set(counts) == set(plain.train.windows)
+    assert all(counts[w] == (3 if w[0] in best_index else 1) for w in plain.train.windows)
+    assert len(mixed.train) == len(plain.train) + 2 * sum(
+        w[0] in best_index for w in plain.train.windows)
+    config.data.upweight = 1  # off: the same windows
+    assert input_pipeline.create_splits(config).train.windows == plain.train.windows
+    for key, value, match in (("upweight", 0, "upweight must"), ("upweight", -1, "upweight must"),
+                              ("upweight_fraction", 1.5, "upweight_fraction")):
+        bad = config.copy_and_resolve_references()
+        bad.data.upweight = 2
+        bad.data[key] = value
+        with pytest.raises(input_pipeline.DataError, match=match):
+            input_pipeline.create_splits(bad)
