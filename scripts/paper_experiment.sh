@@ -181,7 +181,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
   mkdir -p "$RESULTS/videos"
   cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
-    "$R/eval/videos/coach.mp4" "$RESULTS/videos/" || true
+    "$R/eval/videos/DriftModel_k60_e2e_mix.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" \
+    || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
       full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 \
       drift_k60_rtg10 drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix \
