@@ -128,7 +128,7 @@ stage_drift_k60_top10() {
   drift drift_k60_top10 nodrift "${K60[@]}" "${LONG[@]}" --config.data.top_fraction=0.1
 }
 MIX=(--config.data.upweight_fraction=0.25 --config.data.upweight=4)  # every episode kept, the
-# best 25 % by return sampled 4x as often (57 % of the windows)
+# best 25 % by return sampled 4x as often (56 % of the windows)
 stage_drift_k60_mix() { drift drift_k60_mix nodrift "${K60[@]}" "${LONG[@]}" "${MIX[@]}"; }
 E2E=(--config.model.frozen_encoder=False --config.data.batch_size=8
      --config.optim.learning_rate=1e-4 --config.optim.warmup_steps=50
