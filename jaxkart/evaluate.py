@@ -17,8 +17,9 @@ The unperturbed lap (seed base_seed, no perturbation) of each controller is repo
 
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
 "coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
-Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R]" (R: that DT's own
-target return, instead of --target_return; for a sweep, one name per target), and aim-point planners
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]" (R:
+that DT's own target return, instead of --target_return; for a sweep, one name per target; L:
+it drifts when its drift logit exceeds L, not 0), and aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
 planners are rendered; the others run without graphics. Each episode runs in a worker process
@@ -35,7 +36,9 @@ The output directory holds::
 
 results.md (and summary.json) also pair every controller with the coaches run by run: same seed,
 same start perturbation, so the comparison is paired (faster / tied / slower runs, the median
-difference, and an exact sign test), which two medians of 20 runs each cannot show.
+difference, and an exact sign test), which two medians of 20 runs each cannot show. The steps table's drift share is the fraction
+of the controller's steps whose executed action drifted (each run records its drift_steps;
+"-" for the game AI, whose actions are not seen, and for runs recorded before the count).
 
 Rerunning the same command runs only the missing runs (finished ones are kept as they are) and
 rebuilds the summary from all finished runs. A different protocol is refused.
@@ -76,7 +79,8 @@ BUILTIN_CONTROLLERS = {
     "coach_drift": "aim-point coach, drift on",
     "ai": "the game's AI",
 }
-CONTROLLER_HELP = ("use coach, coach_drift, ai, [NAME=]dt:<workdir>[@best|@latest][#target=R] or "
+CONTROLLER_HELP = ("use coach, coach_drift, ai, "
+                   "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
@@ -102,6 +106,7 @@ class ControllerSpec:
     checkpoint_step: int | None = None  # dt, planner: the step of the checkpoint evaluated
     drift: bool = True  # planner: the coach's heuristic may drift (planner_nodrift: never)
     target_return: float | None = None  # dt: its own first return-to-go (None: the protocol's)
+    drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
 
     @property
     def render(self) -> bool:
@@ -139,6 +144,8 @@ class ControllerSpec:
             out["drift"] = self.drift
         if self.target_return is not None:
             out["target_return"] = self.target_return
+        if self.drift_threshold is not None:
+            out["drift_threshold"] = self.drift_threshold
         return out
 
     def effective_target_return(self, protocol: "Protocol") -> float:
@@ -149,9 +156,33 @@ def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "controller"
 
 
+DT_OPTIONS = ("target", "drift_threshold")  # "#key=value" after a dt: controller's workdir
+
+
+def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
+    """"target=285#drift_threshold=-1" -> {"target": 285.0, "drift_threshold": -1.0}."""
+    values = {}
+    for option in options.split("#"):
+        key, _, value = option.partition("=")
+        try:
+            number = float(value) if key in DT_OPTIONS and key not in values else None
+        except ValueError:
+            number = None
+        if number is None or not np.isfinite(number):
+            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number> or "
+                                  f"drift_threshold=<a number>, each once, e.g. "
+                                  f"dt:runs/full#target=300#drift_threshold=-1")
+        values[key] = number
+    if prefix != "dt":
+        raise EvaluationError(f"controller {text!r}: #{'/#'.join(values)}= is for dt: "
+                              f"controllers only (a planner has no return to condition on)")
+    return values
+
+
 def parse_controller(text: str) -> ControllerSpec:
-    """"coach" | "coach_drift" | "ai" | "[NAME=]<kind>:<workdir>[@best|@latest][#target=R]"
-    -> a spec, kind one of dt, planner, planner_nodrift (#target=R: dt only).
+    """"coach" | "coach_drift" | "ai" |
+    "[NAME=]<kind>:<workdir>[@best|@latest][#target=R][#drift_threshold=L]"
+    -> a spec, kind one of dt, planner, planner_nodrift (the # options: dt only).
 
     The default name is "<kind>:<workdir's basename>" (plus "@latest" for the latest
     checkpoint).
@@ -164,20 +195,12 @@ def parse_controller(text: str) -> ControllerSpec:
         raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
     name, prefix, workdir = match.group(1) or "", match.group(2), match.group(3)
     named = match.group(1) is not None
-    target_return = None
+    options = {}
     if "#" in workdir:
-        workdir, option = workdir.rsplit("#", 1)
-        try:
-            target_return = float(option.removeprefix("target=")) \
-                if option.startswith("target=") else None
-        except ValueError:
-            pass
-        if target_return is None or not np.isfinite(target_return):
-            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
-                                  f"e.g. dt:runs/full#target=300")
-        if prefix != "dt":
-            raise EvaluationError(f"controller {text!r}: #target= is for dt: controllers "
-                                  f"only (a planner has no return to condition on)")
+        workdir, option_text = workdir.split("#", 1)
+        options = _dt_options(text, option_text, prefix)
+    target_return = options.get("target")
+    drift_threshold = options.get("drift_threshold")
     which = "best"
     match = re.fullmatch(r"(.*)@(best|latest)", workdir)
     if match:
@@ -191,9 +214,12 @@ def parse_controller(text: str) -> ControllerSpec:
                 + ("@latest" if which == "latest" else ""))
     if target_return is not None and not named:
         name += f"#target={target_return:g}"
+    if drift_threshold is not None and not named:
+        name += f"#drift_threshold={drift_threshold:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=str(Path(workdir).absolute()), which=which,
-                          drift=prefix != "planner_nodrift", target_return=target_return)
+                          drift=prefix != "planner_nodrift", target_return=target_return,
+                          drift_threshold=drift_threshold)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
@@ -280,7 +306,8 @@ class _DTDriver:
         config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
         self.policy = policy.make_policy_fn(config, variables,
                                             target_return=spec.effective_target_return(protocol),
-                                            max_steps=protocol.max_steps)
+                                            max_steps=protocol.max_steps,
+                                            drift_threshold=spec.drift_threshold or 0.0)
 
     def reset(self, seed, target_return):
         self.policy.reset(target_return=target_return)
@@ -359,6 +386,7 @@ def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | Non
     pending = list(steer_perturbation) if steer_perturbation is not None else []
     perturb_start, perturbed, moving = None, 0, False
     done, reported, truncated = False, 0, False
+    drift_steps = None  # steps whose executed action drifted (None: the game AI drives)
     while not done:
         action = driver.act(obs, info)
         if moving and pending:
@@ -368,6 +396,8 @@ def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | Non
             perturbed += 1
             if hasattr(driver, "override"):  # a DT's context holds the steering applied
                 driver.override(action)
+        if action is not None:
+            drift_steps = (drift_steps or 0) + int(bool(action["drift"]))
         obs, reward, terminated, truncated, info = env.step(action)
         driver.observe(reward)
         if frames is not None:
@@ -382,7 +412,8 @@ def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | Non
     return {"seed": int(seed), "steps": int(info["steps"]), "return": float(info["return"]),
             "finished": bool(info["finished"]), "truncated": bool(truncated),
             "rescues": int(info["rescues"]), "distance": float(info["distance"]),
-            "finish_time": info["finish_time"], "perturb_steps": perturbed,
+            "finish_time": info["finish_time"], "drift_steps": drift_steps,
+            "perturb_steps": perturbed,
             "perturb_start": perturb_start, "wall_s": round(wall, 3),
             "steps_per_s": round(info["steps"] / wall, 1) if wall > 0 else None}
 
@@ -461,6 +492,7 @@ def run_job(job: EpisodeJob) -> dict:
               "checkpoint_step": spec.checkpoint_step, "rendered": job.render}
     if spec.kind == "dt":
         record["target_return"] = target_return
+        record["drift_threshold"] = spec.drift_threshold or 0.0
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path
@@ -721,7 +753,10 @@ def summarize(run_records) -> list[dict]:
     """Run records -> one row per controller (in order of first appearance)::
 
         {"controller", "kind", "runs", "steps": describe(...), "return": describe(...),
-         "finish_rate", "mean_rescues", "perturbed_runs"}
+         "finish_rate", "mean_rescues", "perturbed_runs", "target_return", "drift_share"}
+
+    drift_share: the steps driven with drift on over all steps of the controller's runs (None
+    for the game AI, whose actions are not seen, or if a run's record predates the count).
     """
     by_controller: dict[str, list[dict]] = {}
     for record in run_records:
@@ -736,8 +771,16 @@ def summarize(run_records) -> list[dict]:
             "mean_rescues": float(np.mean([r["rescues"] for r in records])),
             "perturbed_runs": int(sum(bool(r.get("perturbed")) for r in records)),
             "target_return": records[0].get("target_return"),
+            "drift_share": _drift_share(records),
         })
     return rows
+
+
+def _drift_share(records) -> float | None:
+    counts = [r.get("drift_steps") for r in records]
+    if any(c is None for c in counts):
+        return None
+    return float(sum(counts) / max(1, sum(r["steps"] for r in records)))
 
 
 # The references of the paired comparison: the coaches, whose runs are perturbed like a DT's.
@@ -822,13 +865,14 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
     out += [f"{line}  " for line in protocol_lines(protocol, runs)] + [""]
     out += ["## Steps (Table 7)", "",
             "| Controller | Runs | Mean | Median | Std | Max | Min | Range | Finish rate "
-            "| Mean rescues |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| Mean rescues | Drift share |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for row in rows:
         s = row["steps"]
         out.append(f"| {row['controller']} | {row['runs']} | "
                    + " | ".join(_fmt(s[k]) for k in STAT_NAMES)
-                   + f" | {row['finish_rate']:.2f} | {row['mean_rescues']:.2f} |")
+                   + f" | {row['finish_rate']:.2f} | {row['mean_rescues']:.2f} | "
+                   + f"{_fmt(row.get('drift_share'), 3)} |")
     own = [f"{row['controller']} {_fmt(float(row['target_return']))}" for row in rows
            if row.get("target_return") is not None
            and float(row["target_return"]) != float(protocol.target_return)]
@@ -918,7 +962,7 @@ def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None =
 
 CSV_FIELDS = ("controller", "kind", "run", "seed", "perturbed", "perturb_steps",
               "perturb_start", "steps", "return", "finished", "truncated", "rescues",
-              "distance", "finish_time", "checkpoint_step", "wall_s", "steps_per_s")
+              "distance", "finish_time", "drift_steps", "checkpoint_step", "wall_s", "steps_per_s")
 
 
 def write_runs_csv(path, records) -> None:

@@ -64,6 +64,9 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.fixed_actions = {"steer": 0.0, "acceleration": 1.0, "drift": 0.0, "brake": 0.0}  # unpredicted
     c.fixed_action_inputs = True  # feed fixed_actions (not the data's) for unpredicted actions'
     # inputs to the action token, as the policy does at evaluation
+    c.hidden_action_inputs = ()  # predicted actions whose past values the action tokens do not
+    # carry (their fixed_actions value instead), e.g. ("drift",): the DT then decides them from
+    # the states and returns, and cannot copy its last drift (the copycat shortcut)
     c.frozen_encoder = False  # the DT takes precomputed `image_embeddings` [B, T, 128]
     c.attention_block = 300  # causal self-attention in query blocks of this many tokens
     # (jaxkart.attention: skips the masked half of the products, hand-written backward; same
@@ -418,11 +421,14 @@ class DecisionTransformer(nn.Module):
     # -- tokens ------------------------------------------------------------------------------
 
     def action_inputs(self, actions):
-        """actions [..., 4] with unpredicted actions replaced by their fixed values."""
+        """actions [..., 4] with unpredicted (if fixed_action_inputs) and hidden_action_inputs
+        actions replaced by their fixed values."""
         cfg = self.config
-        if not cfg.fixed_action_inputs:
+        hidden = tuple(cfg.get("hidden_action_inputs", ()))
+        if not cfg.fixed_action_inputs and not hidden:
             return actions
-        predicted = jnp.array([name in cfg.predict for name in ACTION_NAMES])
+        predicted = jnp.array([(name in cfg.predict or not cfg.fixed_action_inputs)
+                               and name not in hidden for name in ACTION_NAMES])
         fixed = jnp.array([cfg.fixed_actions[name] for name in ACTION_NAMES], jnp.float32)
         return jnp.where(predicted, actions, fixed)
 

@@ -54,17 +54,18 @@ def _model_config(config):
     return config.model if "model" in config else config
 
 
-def outputs_to_action(outputs: dict, model_config) -> jax.Array:
+def outputs_to_action(outputs: dict, model_config, drift_threshold: float = 0.0) -> jax.Array:
     """Model outputs (each [...]) -> the executed action [..., 4] (steer, accel, drift, brake).
 
-    Predicted steer/acceleration are used as they are; predicted drift/brake are logit > 0;
+    Predicted steer/acceleration are used as they are; predicted drift is logit >
+    `drift_threshold` (0: probability > 1/2; below 0 drifts more often), brake logit > 0;
     actions not in `model_config.predict` take their `fixed_actions` value.
     """
     predict, fixed = model_config.predict, model_config.fixed_actions
     values = {
         "steer": outputs["steer"],
         "acceleration": outputs["acceleration"],
-        "drift": (outputs["drift_logit"] > 0).astype(jnp.float32),
+        "drift": (outputs["drift_logit"] > drift_threshold).astype(jnp.float32),
         "brake": (outputs["brake_logit"] > 0).astype(jnp.float32),
     }
     shape = outputs["steer"].shape
@@ -115,7 +116,7 @@ def init_policy_state(model_config, *, max_steps: int, window: int | None) -> di
 
 
 def policy_step(model_config, variables, state, image, velocity, rotation, returns_to_go, step,
-                *, window: int | None):
+                *, window: int | None, drift_threshold: float = 0.0):
     """One pure policy step: (state, o_t, rtg_t, t) -> (packed [8], next state).
 
     image uint8 [H, W, 3]; velocity [3]; rotation [4]; returns_to_go float32 scalar (unscaled);
@@ -147,16 +148,18 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
         last = model.apply(variables, state["states"], state, train=False, last_only=True,
                            method=dt.predict_from_states)
         outputs = {name: value[:, -1] for name, value in last.items()}
-    action = outputs_to_action(outputs, model_config)
+    action = outputs_to_action(outputs, model_config, drift_threshold)
     state["prev_action"] = action
     return _pack(action, outputs), state
 
 
-def _init_context(pol, config, variables, target_return, max_steps) -> None:
-    """What Policy and NaivePolicy share: model config, variables, target, max_steps, window."""
+def _init_context(pol, config, variables, target_return, max_steps, drift_threshold) -> None:
+    """What Policy and NaivePolicy share: model config, variables, target, max_steps, window,
+    the drift threshold."""
     pol.model_config = _model_config(config)
     pol.variables = variables
     pol.target_return = float(target_return)
+    pol.drift_threshold = float(drift_threshold)
     pol.max_steps = int(max_steps or pol.model_config.max_timestep)
     k = int(pol.model_config.context_length)
     pol.window = None if k >= pol.max_steps else k
@@ -169,8 +172,9 @@ class Policy:
     traced: 1 after the first act), `last_outputs` (the raw model outputs of the last act).
     """
 
-    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
-        _init_context(self, config, variables, target_return, max_steps)
+    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
+                 drift_threshold: float = 0.0):
+        _init_context(self, config, variables, target_return, max_steps, drift_threshold)
         k = int(self.model_config.context_length)
         self.mode = "kv_cache" if self.window is None else "window"
         if self.window is not None and self.window > 256:
@@ -182,7 +186,8 @@ class Policy:
         def step_fn(variables, state, image, velocity, rotation, returns_to_go, step):
             self.num_traces += 1  # runs only while tracing
             return policy_step(self.model_config, variables, state, image, velocity, rotation,
-                               returns_to_go, step, window=self.window)
+                               returns_to_go, step, window=self.window,
+                               drift_threshold=self.drift_threshold)
 
         # The context is donated: the cache is updated in place, not copied every step.
         self._step = jax.jit(step_fn, donate_argnums=(1,))
@@ -230,18 +235,21 @@ class Policy:
 
 
 def make_policy_fn(config, variables, *, target_return: float,
-                   max_steps: int | None = None) -> Policy:
+                   max_steps: int | None = None, drift_threshold: float = 0.0) -> Policy:
     """A `Policy` for `variables` {"params", "batch_stats"} of `config` (full or model config).
 
     max_steps: the longest episode (default config.model.max_timestep); it sizes the kv cache and
     decides the mode: whole-episode cache if context_length >= max_steps, else a K window.
     With a frozen encoder, variables must hold the encoder too (params/batch_stats "encoder").
+    drift_threshold: drift when the drift logit exceeds it (0: the trained classifier's 1/2).
     """
-    return Policy(config, variables, target_return=target_return, max_steps=max_steps)
+    return Policy(config, variables, target_return=target_return, max_steps=max_steps,
+                  drift_threshold=drift_threshold)
 
 
 def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,
-                                   max_steps: int | None = None, which: str = "best") -> Policy:
+                                   max_steps: int | None = None, which: str = "best",
+                                   drift_threshold: float = 0.0) -> Policy:
     """`make_policy_fn` on `jaxkart.checkpoints.load_for_inference(checkpoint_dir, which)`.
 
     checkpoint_dir: a training run's workdir; which: "best" (validation loss) or "latest".
@@ -249,7 +257,8 @@ def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,
     from jaxkart import checkpoints  # lazily: the training side owns the checkpoint format
 
     config, variables = checkpoints.load_for_inference(checkpoint_dir, which)
-    return make_policy_fn(config, variables, target_return=target_return, max_steps=max_steps)
+    return make_policy_fn(config, variables, target_return=target_return, max_steps=max_steps,
+                          drift_threshold=drift_threshold)
 
 
 def _bucket(n: int, minimum: int = 16) -> int:
@@ -265,8 +274,9 @@ class NaivePolicy:
     still grows with the step number, as in the reference. Same interface as `Policy`.
     """
 
-    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None):
-        _init_context(self, config, variables, target_return, max_steps)
+    def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
+                 drift_threshold: float = 0.0):
+        _init_context(self, config, variables, target_return, max_steps, drift_threshold)
         model = models.DecisionTransformer(self.model_config)
         self._forward = jax.jit(functools.partial(model.apply, train=False))
         self.reset()
@@ -295,7 +305,8 @@ class NaivePolicy:
         batch["mask"] = (np.arange(size) < n)[None]
         outputs = self._forward(self.variables, batch)
         outputs = {name: value[:, n - 1] for name, value in outputs.items()}
-        action = np.asarray(outputs_to_action(outputs, self.model_config))[0]
+        action = np.asarray(outputs_to_action(outputs, self.model_config,
+                                              self.drift_threshold))[0]
         h["actions"][-1] = action
         self.t += 1
         return _action_dict(action)

@@ -7,13 +7,15 @@
 #
 # Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
 # full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
-# drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_ft bc bc_top eval
+# drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_e2e_mix_long
+# drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin drift_k60_ft bc bc_top eval
 # results.
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
 # (8000: drift_xl, drift_k60_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_DT_E2E_STEPS
-# (800: drift_k60_e2e), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
+# (800: drift_k60_e2e, _e2e_mix), JAXKART_DT_E2E_LONG_STEPS (1200: drift_k60_e2e_mix_long,
+# _e2e_mix10), JAXKART_DT_DRIFTON_STEPS (600: drift_k60_e2e_drifton), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
 # workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -138,6 +140,32 @@ E2E=(--config.model.frozen_encoder=False --config.data.batch_size=8
 # data mix
 stage_drift_k60_e2e() { drift drift_k60_e2e drift_k60 "${K60[@]}" "${E2E[@]}"; }
 stage_drift_k60_e2e_mix() { drift drift_k60_e2e_mix drift_k60 "${K60[@]}" "${E2E[@]}" "${MIX[@]}"; }
+# drift_k60_e2e_mix's best trained on (its validation loss was still falling at step 800), with the
+# same mix (_long) or a stronger one on the fastest episodes (_mix10: the best 10 % sampled 8x,
+# about half the windows)
+E2E_LONG=(--config.train.steps="${JAXKART_DT_E2E_LONG_STEPS:-1200}")
+stage_drift_k60_e2e_mix_long() {
+  drift drift_k60_e2e_mix_long drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${MIX[@]}" "${E2E_LONG[@]}"
+}
+stage_drift_k60_e2e_mix10() {
+  drift drift_k60_e2e_mix10 drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${E2E_LONG[@]}" \
+    --config.data.upweight_fraction=0.1 --config.data.upweight=8
+}
+# ... on the drift-on episodes only (75 of the 300; the drift stages' data is a quarter drift-on,
+# the paper's "all data" half): in closed loop the DTs above drift in 0.1 % of their steps
+# against the drift coach's 6.4 %, see scripts/drift_calibration.py. Its validation split is
+# drawn from the drift-on episodes, so it holds episodes drift_k60_e2e_mix trained on.
+stage_drift_k60_e2e_drifton() {
+  drift drift_k60_e2e_drifton drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" \
+    --config.data.episode_filter=drift --config.train.steps="${JAXKART_DT_DRIFTON_STEPS:-600}"
+}
+# ... with the past drift flags kept out of the action tokens (model.hidden_action_inputs): the
+# DTs above copy their last drift flag (a drift run of the coach is many steps long), so in
+# closed loop they never start drifting, and with a lower threshold never stop.
+stage_drift_k60_e2e_nodriftin() {
+  drift drift_k60_e2e_nodriftin drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${MIX[@]}" \
+    --config.model.hidden_action_inputs="('drift',)"
+}
 stage_drift_k60_ft() {  # drift_k60's best trained on, at a third of the learning rate
   drift drift_k60_ft drift_k60 "${K60[@]}" --config.optim.learning_rate=1e-4 \
     --config.optim.warmup_steps=50 --config.train.steps="${JAXKART_DT_FT_STEPS:-1500}"
@@ -173,7 +201,11 @@ DriftModel_k60_rtg10=dt:$R/drift_k60_rtg10#target=285,\
 DriftModel_k60_top10=dt:$R/drift_k60_top10@latest#target=285,\
 DriftModel_k60_mix=dt:$R/drift_k60_mix@latest#target=285,\
 DriftModel_k60_e2e=dt:$R/drift_k60_e2e#target=285,\
-DriftModel_k60_e2e_mix=dt:$R/drift_k60_e2e_mix#target=285"
+DriftModel_k60_e2e_mix=dt:$R/drift_k60_e2e_mix#target=285,\
+DriftModel_k60_e2e_mix_long=dt:$R/drift_k60_e2e_mix_long#target=285,\
+DriftModel_k60_e2e_mix10=dt:$R/drift_k60_e2e_mix10#target=285,\
+DriftModel_k60_e2e_drifton=dt:$R/drift_k60_e2e_drifton#target=285,\
+DriftModel_k60_e2e_nodriftin=dt:$R/drift_k60_e2e_nodriftin#target=285"
 }
 
 stage_results() {  # the tables, plots and training curves of this run, in results/
@@ -186,6 +218,7 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
       full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 \
       drift_k60_rtg10 drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix \
+      drift_k60_e2e_mix_long drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin \
       drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
       cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
@@ -198,7 +231,8 @@ stage_results() {  # the tables, plots and training curves of this run, in resul
 
 ALL_STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
   full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
-  drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_ft bc bc_top eval
+  drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_e2e_mix_long
+  drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin drift_k60_ft bc bc_top eval
   results)
 STAGES=("$@")
 [ "${#STAGES[@]}" -gt 0 ] || STAGES=("${ALL_STAGES[@]}")

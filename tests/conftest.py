@@ -57,3 +57,23 @@ def synthetic_aim_points(images):
 def synthetic_store(tmp_path):
     """A store of 6 random episodes (20-40 steps, 96x128x3 images) in tmp_path/store."""
     return write_synthetic_store(tmp_path / "store")
+
+
+@pytest.fixture(scope="session")
+def dt_workdir(tmp_path_factory):
+    """A tiny DT trained for one step on synthetic 96x128 episodes (best and latest)."""
+    from configs import default
+    from jaxkart import training
+
+    base = tmp_path_factory.mktemp("dt")
+    store = write_synthetic_store(base / "store", num_episodes=3, min_steps=10, max_steps=16,
+                                  seed=2)
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.window = "episode"
+    config.data.batch_size = 2
+    config.model.context_length = 16
+    config.train.update(steps=1, eval_every=1, checkpoint_every=1, progress_bar=False,
+                        max_eval_batches=1)
+    training.train_and_evaluate(config, base / "dt")
+    return base / "dt"

@@ -128,9 +128,21 @@ def test_parse_controllers():
     assert own.describe()["target_return"] == 300.0 and "target_return" not in plain.describe()
     protocol = ev.Protocol(target_return=500.0)
     assert [s.effective_target_return(protocol) for s in (own, named, plain)] == [300, 1000, 500]
+    # ... and its drift threshold, alone or with a target, in either order.
+    low, both, swapped = ev.parse_controllers(
+        "dt:runs/full#drift_threshold=-1.5,b=dt:runs/full#target=300#drift_threshold=-1,"
+        "c=dt:runs/full@latest#drift_threshold=-1#target=300")
+    assert (low.name, low.drift_threshold, low.target_return) == (
+        "dt:full#drift_threshold=-1.5", -1.5, None)
+    assert (both.target_return, both.drift_threshold) == (300.0, -1.0)
+    assert (swapped.which, swapped.target_return, swapped.drift_threshold) == ("latest", 300, -1)
+    assert both.describe()["drift_threshold"] == -1.0 and "drift_threshold" not in own.describe()
     for bad, message in (("dt:runs/full#target=abc", "target=<a number>"),
                          ("dt:runs/full#speed=3", "target=<a number>"),
-                         ("planner:runs/p#target=300", "dt: controllers only")):
+                         ("dt:runs/full#target=3#target=4", "each once"),
+                         ("dt:runs/full#drift_threshold=nan", "drift_threshold=<a number>"),
+                         ("planner:runs/p#target=300", "dt: controllers only"),
+                         ("planner:runs/p#drift_threshold=-1", "dt: controllers only")):
         with pytest.raises(ev.EvaluationError, match=message):
             ev.parse_controller(bad)
 
@@ -192,6 +204,9 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
     drift = record("coach_drift", "run_0000")
     assert drift["perturb_steps"] == coach[0]["perturb_steps"] == len(ev.perturbation(1234))
     assert record("ai", "run_0000")["perturb_steps"] == 0
+    # Drift steps: the drift-off coach never drifts; the AI's actions are not seen.
+    assert all(r["drift_steps"] == 0 for r in coach)
+    assert isinstance(drift["drift_steps"], int) and record("ai", "run_0000")["drift_steps"] is None
     summary = json.loads((out / "summary.json").read_text())
     assert summary["protocol"]["perturb"] and summary["protocol"]["max_steps"] == 120
     assert [u["controller"] for u in summary["unperturbed"]] == ["coach", "coach_drift", "ai"]
@@ -251,47 +266,28 @@ def test_unknown_track_lists_the_valid_ones(tmp_path):
 
 # --- a Decision Transformer, end to end -----------------------------------------------------
 
-@pytest.fixture(scope="module")
-def dt_workdir(tmp_path_factory):
-    """A tiny DT trained for one step on synthetic 96x128 episodes (best and latest)."""
-    from conftest import write_synthetic_store
-
-    from configs import default
-    from jaxkart import training
-
-    base = tmp_path_factory.mktemp("dt")
-    store = write_synthetic_store(base / "store", num_episodes=3, min_steps=10, max_steps=16,
-                                  seed=2)
-    config = default.get_config()
-    config.data.store = str(store)
-    config.data.window = "episode"
-    config.data.batch_size = 2
-    config.model.context_length = 16
-    config.train.update(steps=1, eval_every=1, checkpoint_every=1, progress_bar=False,
-                        max_eval_batches=1)
-    training.train_and_evaluate(config, base / "dt")
-    return base / "dt"
-
-
 @pytest.mark.game
 @pytest.mark.slow
 def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
     out = tmp_path / "eval"
     # Two episodes each (run 0 and the unperturbed lap): rendered DT episodes are slow here.
     run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach,"
-                      f"low=dt:{dt_workdir}@latest#target=20", "--runs", 1,
+                      f"low=dt:{dt_workdir}@latest#target=20#drift_threshold=-1e9", "--runs", 1,
                       "--max_steps", 60, "--video", "--video_format", "gif", "--out", out)
     assert run.returncode == 0, run.stderr[-3000:]
     markdown = (out / "results.md").read_text()
     for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
         assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach", "low"]
     assert "Target returns other than the protocol's: low 20." in markdown
-    assert json.loads((out / "runs" / "low" / "run_0000.json").read_text())[
-        "target_return"] == 20.0
+    low = json.loads((out / "runs" / "low" / "run_0000.json").read_text())
+    assert (low["target_return"], low["drift_threshold"]) == (20.0, -1e9)
+    # a threshold no logit stays under: every step drifts but the perturbation's
+    assert low["drift_steps"] == low["steps"] - low["perturb_steps"] > 0
     records = [json.loads((out / "runs" / "tiny" / f"{r}.json").read_text())
                for r in ("run_0000", "unperturbed")]
     assert all(r["rendered"] and r["steps"] == 60 and r["checkpoint_step"] == 1
-               and r["target_return"] == 500.0 for r in records)
+               and r["target_return"] == 500.0 and r["drift_threshold"] == 0.0
+               for r in records)
     perturbed, unperturbed = records
     # The time limit cuts the perturbation short: it starts after the ~50-step countdown.
     assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
@@ -368,3 +364,23 @@ def test_paired_compares_run_by_run_with_the_coaches(tmp_path):
     table = table_rows((tmp_path / "results.md").read_text(), "## Paired with the coaches")
     assert table == [["dt", "coach", "5", "3", "1", "1", "-2", "-2.40",
                       f"{ev.sign_test_p(3, 1):.3g}"]]
+
+
+def test_drift_share_counts_the_executed_drift_steps(tmp_path):
+    records = ([dict(_record("coach_drift", i, s, 0.0, True, 0), drift_steps=d)
+                for i, (s, d) in enumerate(((600, 60), (610, 0), (590, 118)))]
+               # the AI's actions are not seen; a record from before the count has none
+               + [dict(_record("ai", i, 650, 0.0, True, 0), kind="ai", drift_steps=None)
+                  for i in range(2)]
+               + [_record("old", 0, 600, 0.0, True, 0),
+                  dict(_record("old", 1, 600, 0.0, True, 0), drift_steps=10)])
+    rows = {row["controller"]: row for row in ev.summarize(records)}
+    assert rows["coach_drift"]["drift_share"] == pytest.approx(178 / 1800)
+    assert rows["ai"]["drift_share"] is None and rows["old"]["drift_share"] is None
+    unperturbed = [dict(_record(n, 0, 600, 0.0, True, 0), run=ev.UNPERTURBED)
+                   for n in ("coach_drift", "ai", "old")]
+    ev.write_results(tmp_path, records, unperturbed, ev.Protocol(), runs=3)
+    table = {r[0]: r for r in table_rows((tmp_path / "results.md").read_text(), "## Steps")}
+    assert (table["coach_drift"][-1], table["ai"][-1], table["old"][-1]) == ("0.099", "-", "-")
+    with open(tmp_path / "runs.csv") as f:
+        assert [r["drift_steps"] for r in csv.DictReader(f)][:3] == ["60", "0", "118"]

@@ -232,6 +232,25 @@ def test_unpredicted_action_inputs_are_fixed(tiny):
         np.testing.assert_array_equal(base[name], changed[name])
 
 
+def test_hidden_action_inputs_are_not_seen(tiny):
+    """hidden_action_inputs=("drift",): same parameters, outputs independent of past drift
+    (a predicted action), still dependent on past steer."""
+    cfg, model, variables, predict = tiny
+    assert "drift" in cfg.predict
+    batch = random_batch(cfg, 2, 8)
+    def flip(column):
+        out = dict(batch, actions=batch["actions"].copy())
+        out["actions"][..., column] = 1 - out["actions"][..., column]
+        return out
+    base = to_np(predict(variables, batch))
+    assert not np.allclose(base["drift_logit"], to_np(predict(variables, flip(2)))["drift_logit"])
+    hidden = models.DecisionTransformer(tiny_config(hidden_action_inputs=("drift",)))
+    apply = lambda b: to_np(hidden.apply(variables, b, train=False))  # noqa: E731
+    for name, value in apply(batch).items():
+        np.testing.assert_array_equal(value, apply(flip(2))[name])
+    assert not np.allclose(apply(batch)["steer"], apply(flip(0))["steer"])
+
+
 def test_behaviour_cloning_ignores_returns_to_go(tiny):
     """condition_on_return=False: same parameters, outputs independent of returns-to-go."""
     cfg, model, variables, predict = tiny

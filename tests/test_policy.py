@@ -162,6 +162,31 @@ def test_window_policy_equals_training_forward_on_last_k_steps():
     assert pol.num_traces == 1
 
 
+def test_drift_threshold_moves_the_executed_drift(kv_setup):
+    """drift_threshold=L: drift is logit > L at every step; NaivePolicy drives the same."""
+    config, variables, _ = kv_setup
+    observations = random_observations(config.model, 12, seed=5)
+    logits = run_episode(policy.make_policy_fn(config, variables, target_return=40.0,
+                                               max_steps=40), observations)["outputs"]
+    threshold = float(np.median(logits["drift_logit"]))
+    history = run_episode(policy.make_policy_fn(config, variables, target_return=40.0,
+                                                max_steps=40, drift_threshold=threshold),
+                          observations)
+    drifted = history["actions"][:, 2]
+    np.testing.assert_array_equal(drifted, history["outputs"]["drift_logit"] > threshold)
+    assert 0 < drifted.sum() < len(drifted)  # the threshold is not trivially passed
+    naive = run_episode_naive(policy.NaivePolicy(config, variables, target_return=40.0,
+                                                 max_steps=40, drift_threshold=threshold),
+                              observations, seed=0)
+    np.testing.assert_array_equal(naive[:, 2], drifted)
+    for extreme, expected in ((-1e9, 1.0), (1e9, 0.0)):
+        for make in (policy.make_policy_fn, policy.NaivePolicy):
+            actions = run_episode_naive(make(config, variables, target_return=40.0,
+                                             max_steps=40, drift_threshold=extreme),
+                                        observations[:4], seed=0)
+            np.testing.assert_array_equal(actions[:, 2], expected)
+
+
 def test_compiles_once_across_episodes(kv_setup):
     config, variables, _ = kv_setup
     pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40)
