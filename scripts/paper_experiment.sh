@@ -7,16 +7,16 @@
 #
 # Stages: collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
 # full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
-# drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_e2e_mix_long
-# drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin drift_k60_ft bc bc_top eval
-# results.
+# drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_e2e_mix10
+# drift_k60_e2e_drifton drift_k60_e2e_drifton_s1 drift_k60_e2e_nodriftin drift_k60_ft bc bc_top
+# eval results.
 # Sizes (environment): JAXKART_AE_STEPS (2000), JAXKART_PLANNER_STEPS (1500),
 # JAXKART_PLANNER_STEER_STEPS (750),
 # JAXKART_DT_STEPS (800), JAXKART_DT_LONG_STEPS (3000: the *_long stages), JAXKART_DT_XL_STEPS
 # (8000: drift_xl, drift_k60_xl), JAXKART_DT_FT_STEPS (1500: drift_k60_ft), JAXKART_DT_E2E_STEPS
-# (800: drift_k60_e2e, _e2e_mix), JAXKART_DT_E2E_LONG_STEPS (1200: drift_k60_e2e_mix_long,
-# _e2e_mix10), JAXKART_DT_DRIFTON_STEPS (600: drift_k60_e2e_drifton), JAXKART_EVAL_RUNS (20); JAXKART_PAPER_RUNS (runs/paper) holds the
-# workdirs, results/lighthouse the tables and plots.
+# (800: drift_k60_e2e, _e2e_mix, _e2e_nodriftin), JAXKART_DT_E2E_LONG_STEPS (1200: _e2e_mix10),
+# JAXKART_DT_DRIFTON_STEPS (600: drift_k60_e2e_drifton, _s1), JAXKART_EVAL_RUNS (20);
+# JAXKART_PAPER_RUNS (runs/paper) holds the workdirs, results/lighthouse the tables and plots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${JAXKART_PY:-.venv/bin/python}"  # JAXKART_PY=echo prints the commands, runs nothing
@@ -140,13 +140,9 @@ E2E=(--config.model.frozen_encoder=False --config.data.batch_size=8
 # data mix
 stage_drift_k60_e2e() { drift drift_k60_e2e drift_k60 "${K60[@]}" "${E2E[@]}"; }
 stage_drift_k60_e2e_mix() { drift drift_k60_e2e_mix drift_k60 "${K60[@]}" "${E2E[@]}" "${MIX[@]}"; }
-# drift_k60_e2e_mix's best trained on (its validation loss was still falling at step 800), with the
-# same mix (_long) or a stronger one on the fastest episodes (_mix10: the best 10 % sampled 8x,
-# about half the windows)
+# drift_k60_e2e_mix's best trained on (its validation loss was still falling at step 800) with a
+# stronger mix on the fastest episodes (the best 10 % sampled 8x, about half the windows)
 E2E_LONG=(--config.train.steps="${JAXKART_DT_E2E_LONG_STEPS:-1200}")
-stage_drift_k60_e2e_mix_long() {
-  drift drift_k60_e2e_mix_long drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${MIX[@]}" "${E2E_LONG[@]}"
-}
 stage_drift_k60_e2e_mix10() {
   drift drift_k60_e2e_mix10 drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${E2E_LONG[@]}" \
     --config.data.upweight_fraction=0.1 --config.data.upweight=8
@@ -155,9 +151,13 @@ stage_drift_k60_e2e_mix10() {
 # the paper's "all data" half): in closed loop the DTs above drift in 0.1 % of their steps
 # against the drift coach's 6.4 %, see scripts/drift_calibration.py. Its validation split is
 # drawn from the drift-on episodes, so it holds episodes drift_k60_e2e_mix trained on.
+DRIFTON=(--config.data.episode_filter=drift --config.train.steps="${JAXKART_DT_DRIFTON_STEPS:-600}")
 stage_drift_k60_e2e_drifton() {
-  drift drift_k60_e2e_drifton drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" \
-    --config.data.episode_filter=drift --config.train.steps="${JAXKART_DT_DRIFTON_STEPS:-600}"
+  drift drift_k60_e2e_drifton drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${DRIFTON[@]}"
+}
+stage_drift_k60_e2e_drifton_s1() {  # the same with seed 1 (dropout, training order)
+  drift drift_k60_e2e_drifton_s1 drift_k60_e2e_mix "${K60[@]}" "${E2E[@]}" "${DRIFTON[@]}" \
+    --config.seed=1 --config.data.shuffle_seed=1
 }
 # ... with the past drift flags kept out of the action tokens (model.hidden_action_inputs): the
 # DTs above copy their last drift flag (a drift run of the coach is many steps long), so in
@@ -202,38 +202,57 @@ DriftModel_k60_top10=dt:$R/drift_k60_top10@latest#target=285,\
 DriftModel_k60_mix=dt:$R/drift_k60_mix@latest#target=285,\
 DriftModel_k60_e2e=dt:$R/drift_k60_e2e#target=285,\
 DriftModel_k60_e2e_mix=dt:$R/drift_k60_e2e_mix#target=285,\
-DriftModel_k60_e2e_mix_long=dt:$R/drift_k60_e2e_mix_long#target=285,\
+DriftModel_k60_e2e_mix_dt-1=dt:$R/drift_k60_e2e_mix#target=285#drift_threshold=-1,\
 DriftModel_k60_e2e_mix10=dt:$R/drift_k60_e2e_mix10#target=285,\
 DriftModel_k60_e2e_drifton=dt:$R/drift_k60_e2e_drifton#target=285,\
+DriftModel_k60_e2e_drifton_s1=dt:$R/drift_k60_e2e_drifton_s1#target=285,\
 DriftModel_k60_e2e_nodriftin=dt:$R/drift_k60_e2e_nodriftin#target=285"
 }
 
+# The results stage copies and writes files itself: in a dry run (JAXKART_PY=echo) it prints
+# those commands too, and touches nothing.
+x() { if [ "$PY" = echo ]; then echo "$*"; else "$@"; fi; }
 stage_results() {  # the tables, plots and training curves of this run, in results/
-  mkdir -p "$RESULTS"
-  cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
-  mkdir -p "$RESULTS/videos"
-  cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
-    "$R/eval/videos/DriftModel_k60_e2e_mix.mp4" "$R/eval/videos/coach.mp4" "$RESULTS/videos/" \
+  x mkdir -p "$RESULTS/videos"
+  x cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
+  x cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
+    "$R/eval/videos/DriftModel_k60_e2e_mix.mp4" "$R/eval/videos/DriftModel_k60_e2e_drifton.mp4" \
+    "$R/eval/videos/coach.mp4" "$R/eval/videos/coach_drift.mp4" "$RESULTS/videos/" \
     || true
   for run in ae_rgb ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift \
       full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 \
       drift_k60_rtg10 drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix \
-      drift_k60_e2e_mix_long drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin \
-      drift_k60_ft bc bc_top25; do
+      drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_drifton_s1 \
+      drift_k60_e2e_nodriftin drift_k60_ft bc bc_top25; do
     if [ -f "$R/$run/learning_curves.png" ]; then
-      cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
-      cp "$R/$run/config.json" "$RESULTS/config_$run.json"
+      x cp "$R/$run/learning_curves.png" "$RESULTS/curves_$run.png"
+      x cp "$R/$run/config.json" "$RESULTS/config_$run.json"
     fi
   done
-  $PY -m jaxkart.dataset_stats "$PAPER" "$NODRIFT" > "$RESULTS/datasets.md"
+  if [ "$PY" = echo ]; then
+    echo "-m jaxkart.dataset_stats $PAPER $NODRIFT > $RESULTS/datasets.md"
+  else
+    $PY -m jaxkart.dataset_stats "$PAPER" "$NODRIFT" > "$RESULTS/datasets.md.tmp"
+    mv "$RESULTS/datasets.md.tmp" "$RESULTS/datasets.md"
+  fi
+  # the paper's figure: its controllers and the best DTs of each session
+  $PY scripts/plot_controllers.py "$R/eval/summary.json" --out "$RESULTS/median_steps_key.png" \
+    --controllers "coach,coach_drift,ai,planner_steer,NoDriftModel,DriftModel,FullModel,BC,\
+BC_top25,DriftModel_k60,DriftModel_k60_e2e_mix,DriftModel_k60_e2e_drifton,\
+DriftModel_k60_e2e_drifton_s1"
+  # the drift output against the coach's, offline (~2 min each; kept once written)
+  for run in drift_k60_e2e_mix drift_k60_e2e_drifton; do
+    out="$RESULTS/drift_calibration_${run#drift_k60_}.md"
+    [ -f "$out" ] || $PY scripts/drift_calibration.py "$R/$run" --out "$out"
+  done
   echo "results: $RESULTS"
 }
 
 ALL_STAGES=(collect ae ae_gray planner planner_steer planner_gray planner_steer_gray nodrift drift
   full drift_long full_long drift_xl drift_k60 drift_k60_xl drift_k60_s1 drift_k60_rtg10
-  drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix drift_k60_e2e_mix_long
-  drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_nodriftin drift_k60_ft bc bc_top eval
-  results)
+  drift_k60_top10 drift_k60_mix drift_k60_e2e drift_k60_e2e_mix
+  drift_k60_e2e_mix10 drift_k60_e2e_drifton drift_k60_e2e_drifton_s1 drift_k60_e2e_nodriftin
+  drift_k60_ft bc bc_top eval results)
 STAGES=("$@")
 [ "${#STAGES[@]}" -gt 0 ] || STAGES=("${ALL_STAGES[@]}")
 for stage in "${STAGES[@]}"; do

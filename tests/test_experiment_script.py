@@ -33,9 +33,15 @@ def test_every_stage_function_is_listed_once_and_documented():
 
 
 def test_dry_run_prints_every_command_and_eval_uses_only_trained_workdirs():
-    stages = [s for s in _all_stages(SCRIPT.read_text()) if s != "results"]  # results copies
+    stages = _all_stages(SCRIPT.read_text())
+    results = ROOT / "results"
+    before = {p: p.stat().st_mtime_ns for p in results.rglob("*")} if results.exists() else {}
     proc = _run(*stages, JAXKART_PAPER_RUNS="R")
     assert proc.returncode == 0, proc.stderr
+    # nothing ran: the results stage printed its copies instead of making them
+    after = {p: p.stat().st_mtime_ns for p in results.rglob("*")} if results.exists() else {}
+    assert after == before
+    assert "cp R/eval/results.md" in proc.stdout
     lines = proc.stdout.splitlines()
     assert [line[3:] for line in lines if line.startswith("== ")] == stages
     trained = set(re.findall(r"--workdir (\S+)", proc.stdout))
