@@ -36,9 +36,10 @@ The output directory holds::
 
 results.md (and summary.json) also pair every controller with the coaches run by run: same seed,
 same start perturbation, so the comparison is paired (faster / tied / slower runs, the median
-difference, and an exact sign test), which two medians of 20 runs each cannot show. The steps table's drift share is the fraction
-of the controller's steps whose executed action drifted (each run records its drift_steps;
-"-" for the game AI, whose actions are not seen, and for runs recorded before the count).
+difference, and an exact sign test), which two medians of 20 runs each cannot show. The steps
+table's drift share is the fraction of the controller's steps whose executed action drifted
+(each run records its drift_steps; "-" for the game AI, whose actions are not seen, and for runs
+recorded before the count).
 
 Rerunning the same command runs only the missing runs (finished ones are kept as they are) and
 rebuilds the summary from all finished runs. A different protocol is refused.

@@ -427,10 +427,10 @@ class DecisionTransformer(nn.Module):
         hidden = tuple(cfg.get("hidden_action_inputs", ()))
         if not cfg.fixed_action_inputs and not hidden:
             return actions
-        predicted = jnp.array([(name in cfg.predict or not cfg.fixed_action_inputs)
-                               and name not in hidden for name in ACTION_NAMES])
+        seen = jnp.array([(name in cfg.predict or not cfg.fixed_action_inputs)
+                          and name not in hidden for name in ACTION_NAMES])
         fixed = jnp.array([cfg.fixed_actions[name] for name in ACTION_NAMES], jnp.float32)
-        return jnp.where(predicted, actions, fixed)
+        return jnp.where(seen, actions, fixed)
 
     def _time(self, timesteps):
         return self.timestep_embed(jnp.clip(timesteps, 0, self.config.max_timestep - 1))

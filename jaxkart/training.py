@@ -483,7 +483,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         if name not in config.loss.weights:
             raise ConfigError(f"loss.weights has no weight for predicted action {name!r}")
     hidden = config.model.get("hidden_action_inputs", ())
-    if isinstance(hidden, str) or any(name not in ACTION_NAMES for name in hidden):
+    if any(name not in ACTION_NAMES for name in hidden):
         raise ConfigError(f"model.hidden_action_inputs must be a tuple of names from "
                           f"{ACTION_NAMES}, e.g. \"('drift',)\", not {hidden!r}")
     if config.task in ("autoencoder", "planner") and config.model.frozen_encoder:

@@ -148,7 +148,7 @@ stage_drift_k60_e2e_mix10() {
     --config.data.upweight_fraction=0.1 --config.data.upweight=8
 }
 # ... on the drift-on episodes only (75 of the 300; the drift stages' data is a quarter drift-on,
-# the paper's "all data" half): in closed loop the DTs above drift in 0.1 % of their steps
+# the paper's "all data" half): in closed loop the DTs above drift in 0.07-0.2 % of their steps
 # against the drift coach's 6.4 %, see scripts/drift_calibration.py. Its validation split is
 # drawn from the drift-on episodes, so it holds episodes drift_k60_e2e_mix trained on.
 DRIFTON=(--config.data.episode_filter=drift --config.train.steps="${JAXKART_DT_DRIFTON_STEPS:-600}")
