@@ -27,26 +27,47 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from jaxkart import game
+from jaxkart import game, game_clock
 
 IMAGE_SHAPE = (96, 128, 3)
+STEP_SIZE = 0.1  # seconds of game time per step (pystk2's default RaceConfig.step_size)
 ENV_ID = "jaxkart/SuperTuxKart-v0"
+FLAT_ENV_ID = "jaxkart/SuperTuxKart-flat-v0"  # one Box action (see FlatActionSuperTuxKartEnv)
 RESCUE_SPEED = 1.0  # m/s: slower than this ...
 RESCUE_INTERVAL = 30  # ... more than this many steps after the last rescue (or the start)
 AIM_LOOKAHEAD = 15.0  # metres along the centre line
 AIM_ANGLE_SCALE = math.radians(45.0)  # angle that maps to aim x = +-1
 
-_TRACKS: list[str] | None = None
-
-
 def list_tracks() -> list[str]:
-    """The tracks the installed game has (pystk2 must be initialised)."""
-    global _TRACKS
-    if _TRACKS is None:
-        import pystk2
+    """Every track the installed game has, read from its assets (no game is started).
 
-        _TRACKS = sorted(pystk2.list_tracks())
-    return _TRACKS
+    The same list as `pystk2.list_tracks()` (a test checks it): the directories of the assets'
+    `tracks/` that hold a `track.xml`.
+    """
+    tracks = game.assets_dir() / "tracks"
+    if not tracks.is_dir():
+        game.ensure_assets()  # raises the clear "assets not found ... install" error
+    return sorted(p.parent.name for p in tracks.glob("*/track.xml"))
+
+
+def track_kinds() -> dict[str, str]:
+    """Each track's kind from the game's own track data (`track.xml`): "race", "arena",
+    "soccer", "cutscene" or "internal" (the overworld, the tutorial): SuperTuxKart's own tests
+    (`Track::isArena`, `isSoccer`, `isCutscene`, `isInternal`)."""
+    import xml.etree.ElementTree as ET
+
+    kinds = {}
+    for name in list_tracks():
+        attrs = ET.parse(game.assets_dir() / "tracks" / name / "track.xml").getroot().attrib
+        flag = {k: attrs.get(k, "N").strip().upper() in ("Y", "YES", "TRUE", "1")
+                for k in ("cutscene", "internal", "soccer", "arena")}
+        kinds[name] = next((k for k, on in flag.items() if on), "race")
+    return kinds
+
+
+def race_tracks() -> list[str]:
+    """The tracks a race can be driven on: not arenas, soccer fields, cutscenes or internal."""
+    return [name for name, kind in track_kinds().items() if kind == "race"]
 
 
 def observation_space(image_shape=IMAGE_SHAPE) -> spaces.Dict:
@@ -104,16 +125,22 @@ class SuperTuxKartEnv(gym.Env):
         self._race = None
         self._closed = False
         self._evicted_error = None
-        game.init_game(self.render_images, self.image_shape[1], self.image_shape[0])
         tracks = list_tracks()
         if track not in tracks:
             raise ValueError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
+        # The game starts at the first reset, not here: building an environment to read its
+        # spaces (Gymnasium's vector envs build one in the parent process) starts nothing.
+        self._pystk2 = None
+        self._state = None
+        self._track_info = None
+        self._last_image = np.zeros(self.image_shape, np.uint8)
+
+    def _start_game(self) -> None:
+        game.init_game(self.render_images, self.image_shape[1], self.image_shape[0])
         import pystk2
 
         self._pystk2 = pystk2
         self._state = pystk2.WorldState()
-        self._track_info = None
-        self._last_image = np.zeros(self.image_shape, np.uint8)
 
     # --- Gymnasium API -------------------------------------------------------------------
 
@@ -121,22 +148,26 @@ class SuperTuxKartEnv(gym.Env):
         super().reset(seed=seed)
         if self._closed:
             raise RuntimeError("reset() on a closed environment")
+        if self._pystk2 is None:
+            self._start_game()
         pystk2 = self._pystk2
         race_seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else int(seed)
         self._stop_race()
         game.take_race(self)
         self._evicted_error = None
         config = pystk2.RaceConfig(track=self.track, laps=self.laps, num_kart=1, seed=race_seed,
-                                   difficulty=self.difficulty)
+                                   difficulty=self.difficulty, step_size=STEP_SIZE)
         player = config.players[0]
         player.controller = (pystk2.PlayerConfig.Controller.AI_CONTROL if self.controller == "ai"
                              else pystk2.PlayerConfig.Controller.PLAYER_CONTROL)
         if self.kart is not None:
             player.kart = self.kart
+        game_clock.start_race(race_seed)  # the same seed: the same race, frames included
         self._race = pystk2.Race(config)
         self._race.start()
         # One tick of the countdown (the kart cannot move yet) so o_0 is a game frame, not the
         # loading screen.
+        game_clock.advance(STEP_SIZE)
         self._race.step() if self.controller == "ai" else self._race.step(pystk2.Action())
         if self._track_info is None:
             self._track_info = _TrackGeometry(pystk2)
@@ -160,6 +191,7 @@ class SuperTuxKartEnv(gym.Env):
         pystk2 = self._pystk2
         kart = self._state.karts[0]
         rescue_now = self._should_rescue(kart)
+        game_clock.advance(STEP_SIZE)  # the scenery's animations move with the game's steps
         if self.controller == "ai":
             if rescue_now:
                 self._race.step(pystk2.Action(rescue=True))
@@ -173,7 +205,7 @@ class SuperTuxKartEnv(gym.Env):
         self._steps += 1
         self._state.update()
         kart = self._state.karts[0]
-        if self._moving_since is None and self._can_move():
+        if self._moving_since is None and self.can_move():
             self._moving_since = self._steps
         progress = max(float(kart.overall_distance), 0.0) if kart.finished_laps >= 0 else 0.0
         # At the finish the game sometimes reports one lap more (a jump of ~880 m on lighthouse
@@ -225,7 +257,10 @@ class SuperTuxKartEnv(gym.Env):
             self._race.stop()
             self._race = None
 
-    def _can_move(self) -> bool:
+    def can_move(self) -> bool:
+        """Whether the race's countdown is over (the kart can move), after the last step."""
+        if self._state is None:
+            return False
         phase = self._state.phase
         phases = self._pystk2.WorldState.Phase
         return phase in (phases.GO_PHASE, phases.MUSIC_PHASE, phases.RACE_PHASE)
@@ -271,6 +306,7 @@ class SuperTuxKartEnv(gym.Env):
             "finished": self._finished,
             "finish_time": float(kart.finish_time) if self._finished else None,
             "race_seed": self._race_seed,
+            "can_move": self._moving_since is not None,
         }
 
 
@@ -332,19 +368,65 @@ class _TrackGeometry:
         return np.clip(np.array([aim_x, aim_y], np.float32), -1.0, 1.0)
 
 
-def make_vector_env(num_envs: int, **env_kwargs) -> gym.vector.AsyncVectorEnv:
-    """`num_envs` environments, each in its own process (pystk2 runs one race per process)."""
+class FlatActionSuperTuxKartEnv(SuperTuxKartEnv):
+    """The same environment with one Box action, for libraries that want a flat action vector
+    (Stable-Baselines3 and the like): float32 [4] = (steer in [-1, 1], acceleration in [0, 1],
+    drift, brake), drift and brake on above 0.5. Registered as "jaxkart/SuperTuxKart-flat-v0".
+    The observation is the same Dict (SB3's MultiInputPolicy takes it)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.action_space = flat_action_space()
+
+    def step(self, action):
+        return super().step(unflatten_action(action))
+
+
+def flat_action_space() -> spaces.Box:
+    return spaces.Box(np.array([-1, 0, 0, 0], np.float32), np.ones(4, np.float32), (4,),
+                      np.float32)
+
+
+def unflatten_action(action) -> dict:
+    """float [4] (steer, acceleration, drift, brake) -> the environment's action dict."""
+    a = np.asarray(action, np.float32).reshape(-1)
+    if a.shape != (4,):
+        raise ValueError(f"a flat action has 4 values (steer, acceleration, drift, brake), "
+                         f"not shape {np.shape(action)}")
+    return {"steer": float(a[0]), "acceleration": float(a[1]), "drift": int(a[2] > 0.5),
+            "brake": int(a[3] > 0.5)}
+
+
+def make_vector_env(num_envs: int, *, flat_actions: bool = False,
+                    **env_kwargs) -> gym.vector.AsyncVectorEnv:
+    """`num_envs` environments, each in its own process (pystk2 runs one race per process).
+
+    The workers are spawned, not forked, so this works from a process that already runs a game.
+    Also what `gymnasium.make_vec(ENV_ID, num_envs=N)` returns (the registered vector entry
+    point).
+    """
+    env_id = FLAT_ENV_ID if flat_actions else ENV_ID
     return gym.vector.AsyncVectorEnv(
-        [functools.partial(_make_registered, **env_kwargs) for _ in range(num_envs)],
+        [functools.partial(_make_registered, env_id, **env_kwargs) for _ in range(num_envs)],
         context="spawn")
 
 
-def _make_registered(**env_kwargs) -> gym.Env:
+def _make_flat_vector_env(num_envs: int, **env_kwargs) -> gym.vector.AsyncVectorEnv:
+    return make_vector_env(num_envs, flat_actions=True, **env_kwargs)
+
+
+def _make_registered(env_id: str = ENV_ID, **env_kwargs) -> gym.Env:
     register()  # in a spawned worker process nothing has registered the id yet
-    return gym.make(ENV_ID, **env_kwargs)
+    return gym.make(env_id, **env_kwargs)
 
 
 def register() -> None:
+    """Registers ENV_ID and FLAT_ENV_ID (done on `import jaxkart`)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="jaxkart.env:SuperTuxKartEnv",
+                     vector_entry_point="jaxkart.env:make_vector_env",
+                     disable_env_checker=False)
+    if FLAT_ENV_ID not in gym.registry:
+        gym.register(id=FLAT_ENV_ID, entry_point="jaxkart.env:FlatActionSuperTuxKartEnv",
+                     vector_entry_point="jaxkart.env:_make_flat_vector_env",
                      disable_env_checker=False)

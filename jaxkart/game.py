@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from jaxkart import game_clock
+
 DEBIAN_ASSETS = Path("/usr/share/games/supertuxkart/data")
 ASSETS_VERSION = "1.4"  # pysupertuxkart2 0.4.0 is built on SuperTuxKart 1.4
 INSTALL_HINT = ("install them with: sudo apt-get install supertuxkart-data "
@@ -121,6 +123,7 @@ class _GameProcess:
         self.image_size: tuple[int, int] | None = None
         self.display: XvfbDisplay | None = None
         self.owner: object | None = None  # the environment holding the race now
+        self.pid: int | None = None  # the process that initialised the game
 
 
 GAME = _GameProcess()
@@ -129,6 +132,13 @@ GAME = _GameProcess()
 def init_game(render: bool, width: int, height: int) -> None:
     """Initialises pystk2 for this process on first use (with or without graphics)."""
     mode = "render" if render else "none"
+    if GAME.mode is not None and GAME.pid != os.getpid():
+        raise GameSetupError(
+            f"this process was forked from process {GAME.pid}, which runs the game: a forked "
+            "child cannot run it (it shares the parent's X connection and GL context); start "
+            "workers with multiprocessing's 'spawn' method, e.g. "
+            "gymnasium.vector.AsyncVectorEnv(fns, context='spawn'), or use "
+            "gymnasium.make_vec / jaxkart.env.make_vector_env")
     if GAME.mode is None:
         ensure_assets()
         import pystk2
@@ -147,10 +157,13 @@ def init_game(render: bool, width: int, height: int) -> None:
             config.screen_width, config.screen_height = width, height
         else:
             config = pystk2.GraphicsConfig.none()
+        if os.environ.get("JAXKART_WALL_CLOCK") != "1":
+            # Before init, so that Irrlicht's timer starts on the virtual clock.
+            game_clock.install()
         with _quiet_stdio():
             pystk2.init(config)
         atexit.register(_shutdown)
-        GAME.mode, GAME.image_size = mode, (width, height)
+        GAME.mode, GAME.image_size, GAME.pid = mode, (width, height), os.getpid()
     elif GAME.mode != mode or (render and GAME.image_size != (width, height)):
         raise GameSetupError(
             f"this process already runs the game with render={GAME.mode == 'render'} at "

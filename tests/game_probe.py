@@ -13,34 +13,102 @@ import warnings
 import numpy as np
 
 
-def check_env(render: bool) -> dict:
+def check_env(render: bool, flat: bool = False) -> dict:
+    """Gymnasium's own env checker on the raw environment (its seed-determinism checks
+    included: two resets with one seed must give equal observations, frames too)."""
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env as gym_check_env
 
     import jaxkart
 
-    env = gym.make(jaxkart.ENV_ID, track="lighthouse", laps=1, render=render, max_steps=200)
+    env = gym.make(jaxkart.FLAT_ENV_ID if flat else jaxkart.ENV_ID, track="lighthouse", laps=1,
+                   render=render, max_steps=200)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if render:
-            # Rendered frames hold scenery animated on the wall clock (a bird in the sky), so
-            # two resets with one seed differ by ~0.02/255 per pixel: check_env's seed
-            # determinism checks cannot hold for images. Everything else is checked.
-            from gymnasium.utils import env_checker as ec
-            from gymnasium.utils import passive_env_checker as pc
-
-            raw = env.unwrapped
-            ec.check_action_space(raw.action_space)
-            ec.check_observation_space(raw.observation_space)
-            ec.check_reset_return_type(raw)
-            ec.check_reset_options(raw)
-            pc.env_reset_passive_checker(raw)
-            pc.env_step_passive_checker(raw, raw.action_space.sample())
-            ec.check_returned_data_not_reused(raw)
-        else:
-            gym_check_env(env.unwrapped)
+        try:
+            gym_check_env(env.unwrapped, skip_render_check=True)
+            error = None
+        except Exception as e:  # noqa: BLE001
+            error = f"{type(e).__name__}: {e}"
     env.close()
-    return {"ok": True, "warnings": [str(w.message) for w in caught]}
+    return {"error": error, "warnings": [str(w.message) for w in caught],
+            "action_space": str(env.action_space)}
+
+
+def lap_frames(seed: int = 7, laps_in_process: int = 2, out: str = "") -> dict:
+    """Rendered noiseless drift-coach laps in this process: steps, and whether each lap's frames
+    equal the first lap's bit for bit. The first lap's frames are saved to `out` (.npy)."""
+    from jaxkart.controllers import Coach
+    from jaxkart.env import SuperTuxKartEnv
+
+    env = SuperTuxKartEnv(render=True, max_steps=850)
+    laps = []
+    for _ in range(laps_in_process):
+        coach = Coach(drift=True)
+        obs, info = env.reset(seed=seed)
+        coach.reset(seed)
+        frames, done = [obs["image"]], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(coach.act(obs, info))
+            frames.append(obs["image"])
+            done = terminated or truncated
+        laps.append((info["steps"], np.stack(frames)))
+    env.close()
+    if out:
+        np.save(out, laps[0][1])
+    first = laps[0][1]
+    return {"steps": [s for s, _ in laps], "finished": bool(info["finished"]),
+            "identical": [bool(f.shape == first.shape and (f == first).all()) for _, f in laps],
+            "differing_frames": [int((f != first).any(axis=(1, 2, 3)).sum())
+                                 if f.shape == first.shape else -1 for _, f in laps]}
+
+
+def make_vec(mode: str, steps: int = 80, after_game: bool = False) -> dict:
+    """gymnasium.make_vec in `mode` ("async", "vector_entry_point"), optionally from a process
+    that already ran a game; its error as one line, or the karts' speeds."""
+    import gymnasium as gym
+
+    import jaxkart
+    from jaxkart.env import SuperTuxKartEnv
+
+    if after_game:
+        SuperTuxKartEnv(render=False).reset(seed=0)
+    try:
+        envs = gym.make_vec(jaxkart.ENV_ID, num_envs=2, vectorization_mode=mode,
+                            render=False, max_steps=100)
+        obs, _ = envs.reset(seed=[0, 1])
+        action = {"steer": np.zeros(2, np.float32), "acceleration": np.ones(2, np.float32),
+                  "drift": np.zeros(2, np.int64), "brake": np.zeros(2, np.int64)}
+        for _ in range(steps):
+            obs, *_ = envs.step(action)
+        envs.close()
+    except Exception as e:  # noqa: BLE001
+        return {"error": f"{type(e).__name__}: {e}".splitlines()[0]}
+    return {"error": None, "speeds": np.linalg.norm(obs["velocity"], axis=-1).tolist(),
+            "type": type(envs).__name__}
+
+
+def spaces_only() -> dict:
+    """Building an environment and reading its spaces starts no game (no Xvfb, no pystk2)."""
+    from jaxkart import game
+    from jaxkart.env import SuperTuxKartEnv
+
+    env = SuperTuxKartEnv(render=True)
+    result = {"observation_space": str(env.observation_space), "game_mode": game.GAME.mode,
+              "display": game.GAME.display is not None}
+    env.close()
+    return result
+
+
+def track_lists() -> dict:
+    """The tracks read from the assets against the game's own list, and their kinds."""
+    from jaxkart import env, game
+
+    assets = env.list_tracks()
+    game.init_game(False, 128, 96)
+    import pystk2
+
+    return {"assets": assets, "game": sorted(pystk2.list_tracks()), "kinds": env.track_kinds()}
 
 
 def drive(render: bool, steps: int, drift: bool = True, controller: str = "coach",

@@ -27,10 +27,69 @@ def probe(name: str, env: dict | None = None, timeout: float = 600, **kwargs) ->
     return json.loads(lines[-1][len("RESULT "):])
 
 
-@pytest.mark.parametrize("render", [False, True], ids=["no_render", "render"])
-def test_check_env_passes(render):
-    result = probe("check_env", render=render)
-    assert result["ok"]
+@pytest.mark.parametrize("render,flat", [(False, False), (True, False), (True, True)],
+                         ids=["no_render", "render", "flat_actions"])
+def test_gymnasium_check_env_passes(render, flat):
+    # Gymnasium's own checker, its reset(seed=...) determinism checks included: with
+    # rendering those compare frames, which only hold on the game's step clock.
+    result = probe("check_env", render=render, flat=flat)
+    assert result["error"] is None, result["error"]
+    if flat:
+        assert result["action_space"].startswith("Box(")
+
+
+def test_check_env_fails_on_the_wall_clock():
+    # The control: with the scenery animated by the wall clock (the game's own behaviour),
+    # check_env's seed-determinism check fails, so the test above can fail.
+    result = probe("check_env", env={"JAXKART_WALL_CLOCK": "1"}, render=True)
+    assert result["error"] is not None and "deterministic" in result["error"]
+
+
+def test_rendered_lap_frames_are_bit_identical(tmp_path):
+    # A whole rendered lap, twice in one process and once in another: every frame equal.
+    first = probe("lap_frames", laps_in_process=2, out=str(tmp_path / "a.npy"))
+    assert first["finished"] and first["steps"][0] == first["steps"][1]
+    assert 550 < first["steps"][0] < 700
+    assert first["identical"] == [True, True], first["differing_frames"]
+    second = probe("lap_frames", laps_in_process=1, out=str(tmp_path / "b.npy"))
+    a = np.load(tmp_path / "a.npy", allow_pickle=False)
+    b = np.load(tmp_path / "b.npy", allow_pickle=False)
+    assert second["steps"] == first["steps"][:1] and a.shape == b.shape
+    assert (a == b).all(), f"{int((a != b).any(axis=(1, 2, 3)).sum())} frames differ"
+
+
+def test_spaces_start_no_game():
+    result = probe("spaces_only")
+    assert result["game_mode"] is None and not result["display"]
+    assert "image" in result["observation_space"]
+
+
+def test_track_list_from_assets_matches_the_game():
+    result = probe("track_lists")
+    assert result["assets"] == result["game"] and "lighthouse" in result["assets"]
+    kinds = result["kinds"]
+    assert kinds["lighthouse"] == "race" and kinds["soccer_field"] == "soccer"
+    assert kinds["battleisland"] == "arena" and kinds["introcutscene"] == "cutscene"
+    assert kinds["overworld"] == "internal"
+    assert sum(k == "race" for k in kinds.values()) >= 15
+
+
+@pytest.mark.parametrize("mode", ["async", "vector_entry_point"])
+def test_gymnasium_make_vec_runs_the_game(mode):
+    result = probe("make_vec", mode=mode)
+    assert result["error"] is None, result["error"]
+    assert min(result["speeds"]) > 1.0, "both karts drive"
+
+
+def test_forked_worker_of_a_game_process_fails_at_once():
+    # Gymnasium's async mode forks; a parent that already ran a game cannot be forked into a
+    # game worker: one clear error, no hang (the probe's timeout would catch a hang).
+    result = probe("make_vec", mode="async", after_game=True, timeout=120)
+    assert result["error"] is not None and "forked" in result["error"]
+    assert "spawn" in result["error"]
+    # The vector entry point spawns its workers: it works from the same parent.
+    result = probe("make_vec", mode="vector_entry_point", after_game=True, timeout=300)
+    assert result["error"] is None, result["error"]
 
 
 def test_coach_laps_lighthouse_without_rendering():
