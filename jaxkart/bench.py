@@ -38,7 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from jaxkart import malloc
+from jaxkart import fileio, malloc
 from jaxkart.policy import with_policy_xla_flags
 
 PARTS = ("train", "torch", "flops", "policy", "game")
@@ -564,11 +564,7 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
     result["derived"] = derive(result)
     result["machine"]["load_average_1m_end"] = os.getloadavg()[0]
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    if out.exists():
-        os.replace(out, out.with_name(out.name + ".previous"))
-    os.replace(tmp, out)
+    fileio.write_json(out, result)
     print(format_table(result))
     print(f"wrote {out}")
     problems = check_complete(result, parts)

@@ -25,6 +25,8 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxkart import fileio
+
 CONFIG_FILE = "config.json"
 LATEST_DIR = "checkpoints"
 BEST_DIR = "best"
@@ -128,9 +130,7 @@ def init_workdir(workdir: str | os.PathLike, config: ml_collections.ConfigDict) 
 
 
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    fileio.write_json(path, data, sort_keys=True)
 
 
 # ----------------------------------------------------------------------------------------------

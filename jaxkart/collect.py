@@ -6,32 +6,27 @@
 
 The schedule is expanded into a fixed list of episodes (index, controller, drift, noise, seed);
 episode i is done when `episode_{i:05d}` exists in the store. Episodes are written atomically
-by worker processes (one game per process), so a run killed at any moment (the main process or
+by worker processes (jaxkart.workers: one game each, many episodes each; a race depends on its
+seed alone), so a run killed at any moment (the main process or
 a worker, even with kill -9) is finished by running the same command again: partial episodes
 are removed, finished ones kept, and a crashed game's episode is redone.
 """
 
 from __future__ import annotations
 
-import ctypes
+import functools
 import json
-import multiprocessing as mp
 import os
-import queue
-import signal
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from jaxkart import episode_store
+from jaxkart import episode_store, fileio, workers
 
 SCHEDULE_FILE = "collection.json"
-MAX_ATTEMPTS = 3  # per episode, counting game crashes
 
 
 @dataclass(frozen=True)
@@ -72,76 +67,55 @@ def _race_settings(config) -> dict:
 _WORKER: dict = {}
 
 
-def _worker_init(progress_queue, settings: dict) -> None:
-    _set_parent_death_signal()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
-    _WORKER.update(queue=progress_queue, settings=settings, envs={})
+def _worker_init(settings: dict) -> None:
+    _WORKER.update(settings=settings, envs={})
 
 
-def _set_parent_death_signal() -> None:
-    """Dies with the main process (kill -9 included), so no orphan writes into the store."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def _worker_env(controller: str):
-    """This process's environment for `controller` (one game per process, reused)."""
+def _worker_env(env_controller: str):
+    """This process's environment for "agent" or "ai" (one game per process, reused)."""
     from jaxkart.env import SuperTuxKartEnv
 
-    kind = "ai" if controller == "ai" else "agent"
     envs = _WORKER["envs"]
-    if kind not in envs:
-        envs[kind] = SuperTuxKartEnv(controller=kind, **_WORKER["settings"])
-    return envs[kind]
+    if env_controller not in envs:
+        envs[env_controller] = SuperTuxKartEnv(controller=env_controller, **_WORKER["settings"])
+    return envs[env_controller]
+
+
+def make_actor(spec: EpisodeSpec, difficulty: int):
+    """The actor of a scheduled episode: the coach (drift, noise) or the game AI."""
+    from jaxkart import actors
+
+    if spec.controller == "ai":
+        return actors.GameAIActor(difficulty=difficulty)
+    return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
+
+
+def episode_meta(actor, result, spec_meta: dict, settings: dict) -> dict:
+    """The meta.json of a recorded episode (rollout.EpisodeResult) in the store's layout."""
+    record = result.record
+    meta = dict(actor.describe(), **spec_meta, **settings, finished=record["finished"],
+                rescues=record["rescues"], distance=record["distance"],
+                finish_time=record["finish_time"], truncated=record["truncated"])
+    meta["return"] = float(np.sum(result.arrays["rewards"].astype(np.float64)))
+    return meta
 
 
 def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
     """Plays one scheduled episode and writes it to the store; returns its metadata."""
-    from jaxkart.controllers import Coach, GameAI
+    from jaxkart import rollout, workers
 
     settings = _WORKER["settings"]
-    env = _worker_env(spec.controller)
-    if spec.controller == "ai":
-        controller = GameAI(difficulty=settings["difficulty"])
-    else:
-        controller = Coach(drift=spec.drift, noise_level=spec.noise_level)
-    obs, info = env.reset(seed=spec.seed)
-    controller.reset(spec.seed)
-    images, velocity, rotation, actions, rewards, aims = [], [], [], [], [], []
-    done, reported = False, 0
-    while not done:
-        action = controller.act(obs, info)
-        if settings["render"]:
-            images.append(obs["image"])
-        velocity.append(obs["velocity"])
-        rotation.append(obs["rotation"])
-        aims.append(info["aim"])
-        obs, reward, terminated, truncated, info = env.step(action)
-        taken = info.get("ai_action", action)
-        actions.append([taken["steer"], taken["acceleration"], taken["drift"], taken["brake"]])
-        rewards.append(reward)
-        done = terminated or truncated
-        if info["steps"] - reported >= 50 or done:
-            _WORKER["queue"].put(info["steps"] - reported)
-            reported = info["steps"]
-    arrays = dict(velocity=np.stack(velocity), rotation=np.stack(rotation),
-                  actions=np.asarray(actions, np.float32), rewards=np.asarray(rewards, np.float32),
-                  aim_points=np.stack(aims))
-    if images:
-        arrays["images"] = np.stack(images)
-    meta = dict(controller.describe(), seed=spec.seed, index=spec.index, **settings,
-                finished=bool(info["finished"]), rescues=int(info["rescues"]),
-                distance=float(info["distance"]), finish_time=info["finish_time"],
-                truncated=bool(truncated))
-    meta["return"] = float(np.sum(np.asarray(rewards, np.float64)))
+    actor = make_actor(spec, settings["difficulty"])
+    env = _worker_env(actor.env_controller)
+    result = rollout.run_episode(env, actor, seed=spec.seed, record=True,
+                                 progress=workers.report)
+    meta = episode_meta(actor, result, dict(seed=spec.seed, index=spec.index), settings)
     name = episode_store.episode_name(spec.index)
     try:
-        episode_store.write_episode(store_dir, name, arrays, meta)
+        episode_store.write_episode(store_dir, name, result.arrays, meta)
     except FileExistsError:
         pass  # finished meanwhile by another run: keep that one
-    meta["steps"] = len(rewards)
+    meta["steps"] = result.record["steps"]
     return meta
 
 
@@ -160,11 +134,7 @@ def _check_schedule(store: Path, config, specs: list[EpisodeSpec]) -> None:
                 f"error: {store} was collected with a different schedule or race settings "
                 f"({path}); use another --config.store, or delete the store to start over")
         return
-    store.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(tmp, path)
+    fileio.write_json(path, record)
 
 
 def collect(config) -> dict:
@@ -177,65 +147,33 @@ def collect(config) -> dict:
     removed = episode_store.remove_partial_episodes(store)
     done = set(episode_store.finished_episode_names(store))
     todo = [s for s in specs if episode_store.episode_name(s.index) not in done]
-    workers = int(config.workers) or os.cpu_count() or 1
-    workers = max(1, min(workers, len(todo))) if todo else 1
+    workers_count = int(config.workers) or os.cpu_count() or 1
+    workers_count = max(1, min(workers_count, len(todo))) if todo else 1
     print(f"collect: {len(specs)} episodes in {store}: {len(specs) - len(todo)} done, "
-          f"{len(todo)} to run on {workers} worker(s)"
+          f"{len(todo)} to run on {workers_count} worker(s)"
           + (f"; removed {len(removed)} partial" if removed else ""), flush=True)
-    attempts = {s.index: 0 for s in todo}
-    frames, start = 0, time.monotonic()
+    start = time.monotonic()
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), unit="ep",
                dynamic_ncols=True, disable=None)
-    context = mp.get_context("spawn")
-    progress = context.Queue()
-    pending = list(todo)
-    failed = []
-    while pending:
-        # One episode per process: the game AI's race depends on earlier races in the same
-        # process (seed 1235: 660 steps as a process's first race, 619 as its second), so a
-        # fresh game per episode keeps every episode reproducible from its seed alone.
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
-                                 initargs=(progress, _race_settings(config)),
-                                 max_tasks_per_child=1) as pool:
-            futures = {}
-            for spec in pending:
-                attempts[spec.index] += 1
-                futures[pool.submit(run_episode, spec, str(store))] = spec
-            pending = []
-            broken = False
-            while futures:
-                finished, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
-                frames += _drain(progress)
-                bar.set_postfix_str(f"{frames / max(time.monotonic() - start, 1e-9):.1f} frames/s")
-                for future in finished:
-                    spec = futures.pop(future)
-                    try:
-                        meta = future.result()
-                        bar.update(1)
-                        bar.write(f"  {episode_store.episode_name(spec.index)}: "
-                                  f"{meta['controller']} drift={spec.drift} "
-                                  f"noise={spec.noise_level} seed={spec.seed}: "
-                                  f"{meta['steps']} steps, return {meta['return']:.1f}, "
-                                  f"finished={meta['finished']}")
-                    except BrokenProcessPool:
-                        broken = True
-                        pending.append(spec)
-                    except Exception as e:  # a game error: retry the episode
-                        bar.write(f"  episode {spec.index} failed: {type(e).__name__}: {e}")
-                        pending.append(spec)
-                if broken:
-                    pending.extend(futures.values())
-                    futures = {}
-                    bar.write("  a game process died; restarting workers and redoing its "
-                              "episodes")
-        if pending:
-            episode_store.remove_partial_episodes(store)  # left by the workers that died
-        for spec in list(pending):
-            if attempts[spec.index] >= MAX_ATTEMPTS:
-                pending.remove(spec)
-                failed.append(spec.index)
-    frames += _drain(progress)
-    bar.close()
+
+    def finished(spec, meta):
+        bar.write(f"  {episode_store.episode_name(spec.index)}: {meta['controller']} "
+                  f"drift={spec.drift} noise={spec.noise_level} seed={spec.seed}: "
+                  f"{meta['steps']} steps, return {meta['return']:.1f}, "
+                  f"finished={meta['finished']}")
+        done_steps.append(meta["steps"])
+
+    done_steps: list[int] = []
+    try:
+        failed = workers.run_tasks(
+            functools.partial(run_episode, store_dir=str(store)), todo,
+            [f"episode {s.index}" for s in todo], workers=workers_count,
+            initializer=_worker_init, initargs=(_race_settings(config),), bar=bar,
+            on_result=finished, on_error=bar.write)
+    finally:
+        episode_store.remove_partial_episodes(store)  # left by workers that died
+        bar.close()
+    frames = sum(done_steps)
     elapsed = time.monotonic() - start
     summary = {"store": str(store), "episodes": len(specs), "ran": len(todo) - len(failed),
                "failed": failed, "frames": frames, "seconds": round(elapsed, 1),
@@ -243,18 +181,9 @@ def collect(config) -> dict:
     print(f"collect: ran {summary['ran']} episodes, {frames} frames in {elapsed:.1f} s "
           f"({summary['frames_per_s']} frames/s)", flush=True)
     if failed:
-        raise SystemExit(f"error: episodes {failed} failed {MAX_ATTEMPTS} times; "
+        raise SystemExit(f"error: {', '.join(failed)} failed {workers.MAX_ATTEMPTS} times; "
                          "see the messages above, then rerun the same command")
     return summary
-
-
-def _drain(progress) -> int:
-    total = 0
-    while True:
-        try:
-            total += progress.get_nowait()
-        except queue.Empty:
-            return total
 
 
 def print_validation(store_dir: str) -> int:

@@ -51,23 +51,20 @@ import csv
 import io
 import json
 import math
-import multiprocessing as mp
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import time
 import warnings
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from jaxkart.collect import MAX_ATTEMPTS, _drain, _set_parent_death_signal
+from jaxkart import fileio, workers
+from jaxkart.workers import MAX_ATTEMPTS
 
 FORMAT_VERSION = 1
 PROTOCOL_FILE = "evaluation.json"
@@ -124,13 +121,6 @@ class ControllerSpec:
         return self.kind != "ai"
 
     @property
-    def needs_fresh_process(self) -> bool:
-        """The game AI's race depends on the races its process ran before (seed 1235: 660
-        steps as a process's first race, 619 as its second), so each AI episode runs as the
-        first race of a new process: reproducible whatever the scheduling or resumption."""
-        return self.kind == "ai"
-
-    @property
     def dirname(self) -> str:
         return safe_name(self.name)
 
@@ -149,7 +139,7 @@ class ControllerSpec:
             out["drift_threshold"] = self.drift_threshold
         return out
 
-    def effective_target_return(self, protocol: "Protocol") -> float:
+    def effective_target_return(self, protocol: Protocol) -> float:
         return protocol.target_return if self.target_return is None else self.target_return
 
 
@@ -271,152 +261,47 @@ def perturbation(seed: int, max_steps: int = 15) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # One episode (worker side).
 
-class _CoachDriver:
-    def __init__(self, drift: bool):
-        from jaxkart.controllers import Coach
+def make_actor(spec: ControllerSpec, protocol: Protocol):
+    """The actor (jaxkart.actors) that drives `spec`'s episodes."""
+    from jaxkart import actors
 
-        self.coach = Coach(drift=drift)
-
-    def reset(self, seed, target_return):
-        self.coach.reset(seed)
-
-    def act(self, obs, info):
-        return self.coach.act(obs, info)
-
-    def observe(self, reward):
-        pass
-
-
-class _GameAIDriver:
-    def reset(self, seed, target_return):
-        pass
-
-    def act(self, obs, info):
-        return None  # the environment (controller="ai") lets the game drive
-
-    def observe(self, reward):
-        pass
-
-
-class _DTDriver:
-    """A trained Decision Transformer (jaxkart.policy), compiled once per worker process."""
-
-    def __init__(self, spec: ControllerSpec, protocol: Protocol):
+    if spec.kind == "coach":
+        return actors.CoachActor(drift=False)
+    if spec.kind == "coach_drift":
+        return actors.CoachActor(drift=True)
+    if spec.kind == "ai":
+        return actors.GameAIActor(difficulty=protocol.difficulty)
+    if spec.kind == "dt":
         from jaxkart import checkpoints, policy  # lazily: only DT workers need JAX
 
         config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
-        self.policy = policy.make_policy_fn(config, variables,
-                                            target_return=spec.effective_target_return(protocol),
-                                            max_steps=protocol.max_steps,
-                                            drift_threshold=spec.drift_threshold or 0.0)
-
-    def reset(self, seed, target_return):
-        self.policy.reset(target_return=target_return)
-
-    def act(self, obs, info):
-        return self.policy.act(obs)
-
-    def override(self, action):
-        self.policy.override_action(action)
-
-    def observe(self, reward):
-        self.policy.observe(reward)
-
-
-class _PlannerDriver:
-    """The coach's heuristic driving from a trained planner's aim point (jaxkart.planner)."""
-
-    def __init__(self, spec: ControllerSpec):
+        pol = policy.make_policy_fn(config, variables,
+                                    target_return=spec.effective_target_return(protocol),
+                                    max_steps=protocol.max_steps,
+                                    drift_threshold=spec.drift_threshold or 0.0)
+        return actors.PolicyActor(pol, {"workdir": spec.workdir})
+    if spec.kind == "planner":
         from jaxkart import checkpoints, planner  # lazily: only planner workers need JAX
 
         config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
-        self.planner = planner.make_planner_fn(config, variables, drift=spec.drift)
-
-    def reset(self, seed, target_return):
-        pass
-
-    def act(self, obs, info):
-        return self.planner.act(obs)
-
-    def observe(self, reward):
-        pass
-
-
-def make_driver(spec: ControllerSpec, protocol: Protocol):
-    """The object that drives `spec`'s episodes: reset(seed, target_return), act, observe."""
-    if spec.kind == "coach":
-        return _CoachDriver(drift=False)
-    if spec.kind == "coach_drift":
-        return _CoachDriver(drift=True)
-    if spec.kind == "ai":
-        return _GameAIDriver()
-    if spec.kind == "dt":
-        return _DTDriver(spec, protocol)
-    if spec.kind == "planner":
-        return _PlannerDriver(spec)
+        return actors.PlannerActor(planner.make_planner_fn(config, variables, drift=spec.drift),
+                                   {"workdir": spec.workdir})
     raise EvaluationError(f"unknown controller kind {spec.kind!r}")
 
 
-def _kart_can_move(world_state) -> bool:
-    """After the countdown (the same test as the environment's rescue rule)."""
-    import pystk2
-
-    world_state.update()
-    phases = pystk2.WorldState.Phase
-    return world_state.phase in (phases.GO_PHASE, phases.MUSIC_PHASE, phases.RACE_PHASE)
-
-
-def play_episode(env, driver, *, seed: int, steer_perturbation: np.ndarray | None,
+def play_episode(env, actor, *, seed: int, steer_perturbation: np.ndarray | None,
                  target_return: float, frames: list | None = None, progress=None) -> dict:
-    """Plays one episode of `driver` in `env` (a SuperTuxKartEnv); returns its run record.
+    """One evaluation episode of `actor` in `env`: its run record (jaxkart.rollout.run_episode).
 
     steer_perturbation: steer values [n] applied (with acceleration 1) from the first step at
-    which the kart can move, instead of the driver's actions; the driver still sees every
+    which the kart can move, instead of the actor's actions; the actor still sees every
     observation and reward, and a DT's context holds the applied actions. None: none.
-    frames: a list to append every observation's image to (a video). progress(steps): called
-    every 50 steps.
     """
-    import pystk2
+    from jaxkart import rollout
 
-    start = time.monotonic()
-    world = pystk2.WorldState()
-    obs, info = env.reset(seed=seed)
-    driver.reset(seed, target_return)
-    if frames is not None:
-        frames.append(obs["image"])
-    pending = list(steer_perturbation) if steer_perturbation is not None else []
-    perturb_start, perturbed, moving = None, 0, False
-    done, reported, truncated = False, 0, False
-    drift_steps = None  # steps whose executed action drifted (None: the game AI drives)
-    while not done:
-        action = driver.act(obs, info)
-        if moving and pending:
-            perturb_start = info["steps"] if perturb_start is None else perturb_start
-            action = {"steer": float(pending.pop(0)), "acceleration": 1.0, "drift": 0,
-                      "brake": 0}
-            perturbed += 1
-            if hasattr(driver, "override"):  # a DT's context holds the steering applied
-                driver.override(action)
-        if action is not None:
-            drift_steps = (drift_steps or 0) + int(bool(action["drift"]))
-        obs, reward, terminated, truncated, info = env.step(action)
-        driver.observe(reward)
-        if frames is not None:
-            frames.append(obs["image"])
-        if not moving and pending:
-            moving = _kart_can_move(world)
-        done = terminated or truncated
-        if progress is not None and (info["steps"] - reported >= 50 or done):
-            progress(info["steps"] - reported)
-            reported = info["steps"]
-    wall = time.monotonic() - start
-    return {"seed": int(seed), "steps": int(info["steps"]), "return": float(info["return"]),
-            "finished": bool(info["finished"]), "truncated": bool(truncated),
-            "rescues": int(info["rescues"]), "distance": float(info["distance"]),
-            "finish_time": info["finish_time"], "drift_steps": drift_steps,
-            "perturb_steps": perturbed,
-            "perturb_start": perturb_start, "wall_s": round(wall, 3),
-            "steps_per_s": round(info["steps"] / wall, 1) if wall > 0 else None}
+    return rollout.run_episode(env, actor, seed=seed, target_return=target_return,
+                               steer_perturbation=steer_perturbation, frames=frames,
+                               progress=progress).record
 
 
 @dataclass(frozen=True)
@@ -439,11 +324,9 @@ class EpisodeJob:
 _WORKER: dict = {}
 
 
-def _worker_init(progress_queue, protocol: Protocol, render: bool, image_shape) -> None:
-    _set_parent_death_signal()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
-    _WORKER.update(queue=progress_queue, protocol=protocol, render=render,
-                   image_shape=tuple(image_shape), envs={}, drivers={})
+def _worker_init(protocol: Protocol, render: bool, image_shape) -> None:
+    _WORKER.update(protocol=protocol, render=render, image_shape=tuple(image_shape), envs={},
+                   actors={})
 
 
 def _worker_env(kind: str):
@@ -459,7 +342,7 @@ def _worker_env(kind: str):
     return envs[kind]
 
 
-class FatalEvaluationError(RuntimeError):
+class FatalEvaluationError(workers.FatalTaskError):
     """A worker's error that a retry cannot fix (bad track, checkpoint, game set-up)."""
 
 
@@ -471,22 +354,21 @@ def run_job(job: EpisodeJob) -> dict:
     spec = job.controller
     try:
         env = _worker_env(spec.env_controller)
-        if spec.name not in _WORKER["drivers"]:
-            _WORKER["drivers"][spec.name] = make_driver(spec, protocol)
+        if spec.name not in _WORKER["actors"]:
+            _WORKER["actors"][spec.name] = make_actor(spec, protocol)
     except (ValueError, GameSetupError, ImportError) as e:
         raise FatalEvaluationError(f"{spec.name}: {type(e).__name__}: {e}") from None
     except Exception as e:
         if type(e).__name__ == "CheckpointError":
             raise FatalEvaluationError(f"{spec.name}: {e}") from None
         raise
-    driver = _WORKER["drivers"][spec.name]
+    actor = _WORKER["actors"][spec.name]
     steers = (perturbation(job.seed, protocol.perturb_max_steps)
               if job.perturb and spec.perturbable else None)
     frames = [] if job.video_path else None
     target_return = spec.effective_target_return(protocol)
-    record = play_episode(env, driver, seed=job.seed, steer_perturbation=steers,
-                          target_return=target_return, frames=frames,
-                          progress=_WORKER["queue"].put)
+    record = play_episode(env, actor, seed=job.seed, steer_perturbation=steers,
+                          target_return=target_return, frames=frames, progress=workers.report)
     record = {"controller": spec.name, "kind": spec.kind,
               "run": UNPERTURBED if job.run is None else job.run,
               "perturbed": bool(job.perturb and spec.perturbable), **record,
@@ -505,22 +387,7 @@ def run_job(job: EpisodeJob) -> dict:
 # ----------------------------------------------------------------------------------------------
 # Files.
 
-def write_json_atomic(path, data) -> None:
-    """Writes JSON under a temporary name in the same directory, then renames it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+write_json_atomic = fileio.write_json
 
 
 def write_video(frames, path) -> None:
@@ -534,7 +401,7 @@ def write_video(frames, path) -> None:
 
         buffer = io.BytesIO()
         iio.imwrite(buffer, frames, extension=".gif", duration=100, loop=0)
-        _write_bytes_atomic(path, buffer.getvalue())
+        fileio.write_bytes(path, buffer.getvalue())
         return
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg is None:
@@ -542,16 +409,14 @@ def write_video(frames, path) -> None:
                                    "(scripts/setup.sh) or use --video_format=gif")
     height, width = frames.shape[1:3]
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")  # fork + exec
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    run = subprocess.run(
-        [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
-         "-s", f"{width}x{height}", "-r", "10", "-i", "-", "-c:v", "libx264",
-         "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(tmp)],
-        input=frames.tobytes(), capture_output=True)
-    if run.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"ffmpeg failed: {run.stderr.decode(errors='replace')[-500:]}")
-    os.replace(tmp, path)
+    with fileio.atomic_path(path) as tmp:
+        run = subprocess.run(
+            [ffmpeg, "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
+             "-s", f"{width}x{height}", "-r", "10", "-i", "-", "-c:v", "libx264",
+             "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(tmp)],
+            input=frames.tobytes(), capture_output=True)
+        if run.returncode != 0:
+            raise RuntimeError(f"ffmpeg failed: {run.stderr.decode(errors='replace')[-500:]}")
 
 
 def run_path(out: Path, spec: ControllerSpec, run: int | None) -> Path:
@@ -574,9 +439,7 @@ def remove_partial_files(out: Path) -> list[Path]:
     removed = []
     for directory in (out / RUNS_DIR, out / VIDEOS_DIR):
         if directory.is_dir():
-            for tmp in directory.rglob(".*.tmp*"):
-                tmp.unlink(missing_ok=True)
-                removed.append(tmp)
+            removed += fileio.remove_temporaries(directory)
     return removed
 
 
@@ -615,30 +478,16 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
 # Checks done before anything runs.
 
 def check_track(track: str) -> None:
-    """Refuses a track the game does not have, listing the valid ones.
-
-    Fast path: the track's directory in the game's assets. Otherwise the list comes from the
-    game itself (pystk2.list_tracks), in a short-lived process: pystk2 initialises once per
-    process and this one may need another set-up later.
-    """
-    from jaxkart import game
-
-    if (game.assets_dir() / "tracks" / track / "track.xml").is_file():
-        return
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-        try:
-            tracks = pool.submit(_game_tracks).result(timeout=120)
-        except game.GameSetupError as e:
-            raise EvaluationError(str(e)) from None
-    if track not in tracks:
-        raise EvaluationError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
-
-
-def _game_tracks() -> list[str]:
+    """Refuses a track the game does not have, listing the valid ones (from the game's assets:
+    no game is started)."""
     from jaxkart import env, game
 
-    game.init_game(False, IMAGE_SHAPE[1], IMAGE_SHAPE[0])
-    return env.list_tracks()
+    try:
+        tracks = env.list_tracks()
+    except game.GameSetupError as e:
+        raise EvaluationError(str(e)) from None
+    if track not in tracks:
+        raise EvaluationError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
 
 
 def _checkpoint_step(workdir: Path, which: str) -> int | None:
@@ -911,7 +760,7 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
 def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int,
                    pairs: list[dict] | None = None) -> str:
     text = markdown_tables(rows, unperturbed, protocol, runs, pairs)
-    _write_bytes_atomic(Path(path), text.encode())
+    fileio.write_bytes(path, text.encode())
     return text
 
 
@@ -958,12 +807,13 @@ def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None =
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     plt.close(fig)
-    _write_bytes_atomic(Path(path), buffer.getvalue())
+    fileio.write_bytes(path, buffer.getvalue())
 
 
 CSV_FIELDS = ("controller", "kind", "run", "seed", "perturbed", "perturb_steps",
               "perturb_start", "steps", "return", "finished", "truncated", "rescues",
-              "distance", "finish_time", "drift_steps", "checkpoint_step", "wall_s", "steps_per_s")
+              "distance", "finish_time", "drift_steps", "checkpoint_step", "wall_s", "steps_per_s",
+              "actor_s", "env_s")
 
 
 def write_runs_csv(path, records) -> None:
@@ -972,7 +822,7 @@ def write_runs_csv(path, records) -> None:
     writer.writeheader()
     for record in records:
         writer.writerow(record)
-    _write_bytes_atomic(Path(path), buffer.getvalue().encode())
+    fileio.write_bytes(path, buffer.getvalue().encode())
 
 
 def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
@@ -1028,73 +878,33 @@ def plan_jobs(out: Path, specs, protocol: Protocol, runs: int, video: str | None
     return jobs
 
 
-def _run_jobs(jobs: list[EpisodeJob], protocol: Protocol, workers: int, bar) -> list[str]:
-    """Plays the jobs in worker processes, one pool per (render, image size); retries a job
-    whose game crashed up to MAX_ATTEMPTS times. Returns the labels of jobs that failed."""
+def _run_jobs(jobs: list[EpisodeJob], protocol: Protocol, workers_: int, bar) -> list[str]:
+    """Plays the jobs in worker processes (jaxkart.workers), one pool per (render, image size);
+    retries a job whose game crashed. Returns the labels of jobs that failed."""
     # Spawned workers exec a fresh interpreter: JAX's fork warning (a DT was checked here) does
     # not apply.
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-    context = mp.get_context("spawn")
     # Workers run the policy single-threaded next to their game (spawned children read XLA_FLAGS
     # when they start JAX).
     from jaxkart.policy import with_policy_xla_flags
 
     os.environ["XLA_FLAGS"] = with_policy_xla_flags(os.environ.get("XLA_FLAGS"))
-    progress = context.Queue()
     groups: dict[tuple, list[EpisodeJob]] = {}
     for job in jobs:
+        # Every race depends on its seed alone (the game's rand() is seeded per race), so
+        # workers run many episodes each, in any order.
         shape = job.controller.image_shape if job.render else IMAGE_SHAPE
-        fresh = job.controller.needs_fresh_process
-        groups.setdefault((job.render, tuple(shape), fresh), []).append(job)
-    attempts = {id(job): 0 for job in jobs}
-    failed, steps, start = [], 0, time.monotonic()
-    for (render, shape, fresh), pending in sorted(groups.items(), key=lambda kv: kv[0]):
-        while pending:
-            pool = ProcessPoolExecutor(max(1, min(workers, len(pending))), mp_context=context,
-                                       initializer=_worker_init,
-                                       initargs=(progress, protocol, render, shape),
-                                       max_tasks_per_child=1 if fresh else None)
-            futures = {}
-            for job in pending:
-                attempts[id(job)] += 1
-                futures[pool.submit(run_job, job)] = job
-            pending = []
-            try:
-                while futures:
-                    done, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
-                    steps += _drain(progress)
-                    bar.set_postfix_str(f"{steps / max(time.monotonic() - start, 1e-9):.0f} "
-                                        "steps/s")
-                    broken = False
-                    for future in done:
-                        job = futures.pop(future)
-                        try:
-                            record = future.result()
-                        except FatalEvaluationError as e:
-                            pool.shutdown(wait=False, cancel_futures=True)
-                            raise EvaluationError(str(e)) from None
-                        except BrokenProcessPool:
-                            broken = True
-                            pending.append(job)
-                            continue
-                        except Exception as e:  # a game error: retry the episode
-                            bar.write(f"  {job.label} failed: {type(e).__name__}: {e}")
-                            pending.append(job)
-                            continue
-                        bar.update(1)
-                        bar.write(_run_line(job, record))
-                    if broken:
-                        pending.extend(futures.values())
-                        futures = {}
-                        bar.write("  a game process died; restarting workers and redoing its "
-                                  "episodes")
-            finally:
-                pool.shutdown(wait=not pending and not futures, cancel_futures=True)
-            for job in list(pending):
-                if attempts[id(job)] >= MAX_ATTEMPTS:
-                    pending.remove(job)
-                    failed.append(job.label)
-    steps += _drain(progress)
+        groups.setdefault((job.render, tuple(shape)), []).append(job)
+    failed = []
+    for (render, shape), group in sorted(groups.items(), key=lambda kv: kv[0]):
+        try:
+            failed += workers.run_tasks(
+                run_job, group, [job.label for job in group], workers=workers_,
+                initializer=_worker_init, initargs=(protocol, render, shape),
+                bar=bar, on_error=bar.write,
+                on_result=lambda job, record: bar.write(_run_line(job, record)))
+        except FatalEvaluationError as e:
+            raise EvaluationError(str(e)) from None
     return failed
 
 

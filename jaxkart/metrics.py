@@ -12,6 +12,8 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+from jaxkart import fileio
+
 METRICS_FILE = "metrics.jsonl"
 PLOT_FILE = "learning_curves.png"
 
@@ -28,11 +30,7 @@ class MetricsWriter:
         if not self.path.exists():
             return
         records = [r for r in read_metrics(self.path) if r["step"] <= step]
-        tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w") as f:
-            for record in records:
-                f.write(json.dumps(record) + "\n")
-        os.replace(tmp, self.path)
+        fileio.write_lines(self.path, [json.dumps(record) for record in records])
 
     def write(self, step: int, scalars: Mapping[str, float]) -> None:
         record = {"step": int(step)}
@@ -95,8 +93,6 @@ def plot_learning_curves(metrics_path: str | os.PathLike, png_path: str | os.Pat
     ax_lr.grid(alpha=0.3)
     fig.tight_layout()
     png_path = Path(png_path)
-    tmp = png_path.with_name(f".{png_path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    fileio.save_figure(fig, png_path, dpi=100)
     plt.close(fig)
-    os.replace(tmp, png_path)
     return png_path

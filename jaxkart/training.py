@@ -36,7 +36,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxkart import checkpoints, input_pipeline, models
+from jaxkart import checkpoints, fileio, input_pipeline, models
 from jaxkart import metrics as metrics_lib
 from jaxkart import planner as planner_lib
 
@@ -453,9 +453,7 @@ def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: M
         if cache_dir is None:
             table[ref.key] = out
         else:
-            tmp = Path(cache_dir) / f".{ref.key}.tmp.npy"
-            np.save(tmp, out)
-            os.replace(tmp, Path(cache_dir) / f"{ref.key}.npy")
+            fileio.save_npy(Path(cache_dir) / f"{ref.key}.npy", out)
     return table if cache_dir is None else str(cache_dir)
 
 

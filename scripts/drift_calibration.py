@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxkart import checkpoints, input_pipeline, models  # noqa: E402
+from jaxkart import checkpoints, fileio, input_pipeline, models  # noqa: E402
 
 THRESHOLDS = (-3.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5)
 
@@ -110,10 +110,7 @@ def main(argv=None) -> int:
                   drift_logits(config, variables, val, args.batch_size))
     print(text)
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, args.out)
+        fileio.write_text(args.out, text)
     return 0
 
 

@@ -224,7 +224,7 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
     assert {k: runs_after[k] for k in runs_before} == runs_before
     # Redone runs are the same runs: the coach is deterministic, and every AI episode is its
     # process's first race (the AI's race depends on the races run before it in a process).
-    timing = ("wall_s", "steps_per_s")
+    timing = ("wall_s", "steps_per_s", "actor_s", "env_s")
     for redone, original in ((record("coach", "run_0001"), coach[1]),
                              (record("ai", "unperturbed"), ai_unperturbed)):
         assert ({k: v for k, v in redone.items() if k not in timing}

@@ -1,0 +1,198 @@
+"""One actor interface for everything that drives: the coach, the game AI, a trained DT, the image
+planner, and mixtures of them (DAgger's beta schedule).
+
+An actor, in the acme style::
+
+    actor.reset(seed, target_return)    # a new episode (the seed of the race and of any noise)
+    action = actor.act(obs, info)       # the action dict for this step (None: the game AI drives)
+    actor.observe(executed, reward)     # what was really done (a perturbation, the expert's
+                                        # step of a mixture, the AI's action) and what it earned
+    actor.labels()                      # optional: per-step labels to store beside the step
+    actor.describe()                    # JSON-able metadata for the episode's meta.json
+
+`jaxkart.rollout.run_episode` is the one loop that drives any actor, for collection,
+evaluation and closed-loop rollouts. The game AI needs its environment made with
+controller="ai": `actor.env_controller` says which environment an actor needs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxkart import controllers
+
+
+class Actor:
+    """The base: a stateless actor that needs an "agent" environment."""
+
+    name = "actor"
+    env_controller = "agent"
+
+    def reset(self, seed: int, target_return: float | None = None) -> None:
+        pass
+
+    def act(self, obs: dict, info: dict) -> dict | None:
+        raise NotImplementedError
+
+    def observe(self, executed: dict, reward: float) -> None:
+        pass
+
+    def labels(self) -> dict | None:
+        """Labels of the last step (arrays by name), or None."""
+        return None
+
+    def describe(self) -> dict:
+        return {"controller": self.name}
+
+
+class CoachActor(Actor):
+    """The aim-point coach (`controllers.Coach`): exact aim point from privileged state."""
+
+    def __init__(self, drift: bool = True, noise_level: float = 0.0):
+        self.coach = controllers.Coach(drift=drift, noise_level=noise_level)
+        self.name = "coach"
+
+    def reset(self, seed, target_return=None):
+        self.coach.reset(seed)
+
+    def act(self, obs, info):
+        return self.coach.act(obs, info)
+
+    def describe(self):
+        return self.coach.describe()
+
+
+class GameAIActor(Actor):
+    """The game's own AI: the environment (controller="ai") drives; `observe` gets its action."""
+
+    name = "ai"
+    env_controller = "ai"
+
+    def __init__(self, difficulty: int = 0):
+        self.difficulty = int(difficulty)
+
+    def act(self, obs, info):
+        return None
+
+    def describe(self):
+        return {"controller": self.name, "difficulty": self.difficulty}
+
+
+class PolicyActor(Actor):
+    """A trained Decision Transformer (`jaxkart.policy.Policy`): its context holds the executed
+    actions, and its return-to-go falls by each reward."""
+
+    name = "dt"
+
+    def __init__(self, policy, description: dict | None = None):
+        self.policy = policy
+        self.description = dict(description or {})
+        self._own = None
+
+    def reset(self, seed, target_return=None):
+        self.policy.reset(target_return=target_return)
+
+    def act(self, obs, info):
+        self._own = self.policy.act(obs)
+        return self._own
+
+    def observe(self, executed, reward):
+        if executed != self._own:  # a perturbation or the expert's step of a mixture
+            self.policy.override_action(executed)
+        self.policy.observe(reward)
+
+    def describe(self):
+        return {"controller": self.name, **self.description}
+
+
+class PlannerActor(Actor):
+    """The coach's heuristic on a trained planner's aim point (`jaxkart.planner`)."""
+
+    name = "planner"
+
+    def __init__(self, planner, description: dict | None = None):
+        self.planner = planner
+        self.description = dict(description or {})
+        self.last_aim = None
+
+    def act(self, obs, info):
+        self.last_aim = self.planner.predict(obs["image"])
+        speed = float(np.linalg.norm(obs["velocity"]))
+        return controllers.coach_action(self.last_aim, speed, self.planner.drift)
+
+    def describe(self):
+        return {"controller": self.name, "drift": self.planner.drift, **self.description}
+
+
+class MixtureActor(Actor):
+    """DAgger's mixture: each step the expert acts with probability `beta`, else the learner.
+
+    Both are asked every step (the learner's context and the expert's labels need it); the
+    executed action is passed to both. `labels()` gives the expert's action for every step
+    ("expert_actions", the label DAgger trains on) and whether the expert acted
+    ("expert_acted"). The draws come from the episode's seed: a rerun is the same episode.
+    """
+
+    def __init__(self, expert: Actor, learner: Actor, beta: float):
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], not {beta}")
+        self.expert, self.learner, self.beta = expert, learner, float(beta)
+        self.name = f"mixture({expert.name},{learner.name})"
+        self.rng = np.random.default_rng(0)
+        self._last = None
+
+    def reset(self, seed, target_return=None):
+        self.rng = np.random.default_rng([int(seed), 0xDA66E2])
+        self.expert.reset(seed, target_return)
+        self.learner.reset(seed, target_return)
+
+    def act(self, obs, info):
+        expert_action = self.expert.act(obs, info)
+        learner_action = self.learner.act(obs, info)
+        expert_acts = bool(self.rng.uniform() < self.beta)
+        self._last = (expert_action, expert_acts)
+        return expert_action if expert_acts else learner_action
+
+    def observe(self, executed, reward):
+        self.expert.observe(executed, reward)
+        self.learner.observe(executed, reward)
+
+    def labels(self):
+        expert_action, expert_acts = self._last
+        return {"expert_actions": action_vector(expert_action),
+                "expert_acted": np.uint8(expert_acts)}
+
+    def describe(self):
+        return {"controller": "mixture", "beta": self.beta, "expert": self.expert.describe(),
+                "learner": self.learner.describe()}
+
+
+class ExpertLabels(Actor):
+    """Any actor driving alone, with the expert's action recorded beside each step as a label
+    (DAgger with beta = 0, or the ODT-style self-generated episodes with coach labels)."""
+
+    def __init__(self, actor: Actor, expert: Actor):
+        self.mixture = MixtureActor(expert, actor, beta=0.0)
+        self.name = actor.name
+        self.env_controller = actor.env_controller
+
+    def reset(self, seed, target_return=None):
+        self.mixture.reset(seed, target_return)
+
+    def act(self, obs, info):
+        return self.mixture.act(obs, info)
+
+    def observe(self, executed, reward):
+        self.mixture.observe(executed, reward)
+
+    def labels(self):
+        return self.mixture.labels()
+
+    def describe(self):
+        return self.mixture.describe()
+
+
+def action_vector(action: dict) -> np.ndarray:
+    """An action dict -> float32 [4] (steer, acceleration, drift, brake), the store's layout."""
+    return np.array([float(action["steer"]), float(action["acceleration"]),
+                     float(int(action["drift"])), float(int(action["brake"]))], np.float32)
