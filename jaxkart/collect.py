@@ -34,27 +34,75 @@ class EpisodeSpec:
     """One scheduled episode."""
 
     index: int
-    controller: str  # "coach" or "ai"
-    drift: bool  # coach only: drift allowed
+    controller: str  # "coach", "ai" or "learner" (closed loop: a trained model drives)
+    drift: bool  # coach: drift allowed (learner: the labelling coach's drift)
     noise_level: float  # coach only: 0, 0.5 (medium) or 1 (high)
     seed: int  # race seed and noise seed
+    # Closed-loop episodes only (left out of the schedule record at their defaults):
+    learner: str = ""  # "dt:<workdir>" or "planner:<workdir>" (its best checkpoint)
+    beta: float = 0.0  # DAgger: each step the coach acts with probability beta, else the learner
+    target_return: float | None = None  # dt: its first return-to-go
+    perturb_max_steps: int = 0  # a random start perturbation of 1 to this many steps (0: none)
+    round: int = 0  # the closed-loop round that collected it (bookkeeping)
+
+
+CONTROLLERS = ("coach", "ai", "learner")
+LEARNER_KINDS = ("dt", "planner")
 
 
 def expand_schedule(config) -> list[EpisodeSpec]:
-    """The schedule's groups, in order, as a flat list of episodes with seeds base_seed + i."""
+    """The schedule's groups, in order, as a flat list of episodes with seeds base_seed + i.
+
+    A group is dict(controller="coach", drift=..., noise_level=..., episodes=N),
+    dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
+    dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
+    drift=True, target_returns=[...] (dt: cycled over the group's episodes),
+    perturb_max_steps=15, round=1, episodes=N). Every step of a learner episode stores the
+    coach's action as a label ("expert_actions") and whether the coach acted ("expert_acted").
+    """
     specs = []
     for group in config.schedule:
         controller = group["controller"]
-        if controller not in ("coach", "ai"):
+        if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r} in the schedule; "
-                             "use 'coach' or 'ai'")
-        for _ in range(int(group["episodes"])):
+                             f"use one of {', '.join(CONTROLLERS)}")
+        extra = {}
+        if controller == "learner":
+            learner = str(group.get("learner", ""))
+            kind, _, workdir = learner.partition(":")
+            if kind not in LEARNER_KINDS or not workdir:
+                raise ValueError(f"a learner group needs learner='dt:<workdir>' or "
+                                 f"'planner:<workdir>', not {learner!r}")
+            beta = float(group.get("beta", 0.0))
+            if not 0.0 <= beta <= 1.0:
+                raise ValueError(f"beta must be in [0, 1], not {beta}")
+            if kind == "dt" and not group.get("target_returns"):
+                raise ValueError(f"a DT learner group ({learner}) needs target_returns=[...]")
+            extra = dict(learner=learner, beta=beta,
+                         perturb_max_steps=int(group.get("perturb_max_steps", 0)),
+                         round=int(group.get("round", 0)))
+        targets = list(group.get("target_returns", [])) or [None]
+        for i in range(int(group["episodes"])):
             index = len(specs)
+            target = targets[i % len(targets)]
             specs.append(EpisodeSpec(index=index, controller=controller,
                                      drift=bool(group.get("drift", True)),
                                      noise_level=float(group.get("noise_level", 0.0)),
-                                     seed=int(config.base_seed) + index))
+                                     seed=int(config.base_seed) + index,
+                                     target_return=None if target is None else float(target),
+                                     **extra))
     return specs
+
+
+_SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
+                  for f in ("learner", "beta", "target_return", "perturb_max_steps", "round")}
+
+
+def spec_record(spec: EpisodeSpec) -> dict:
+    """The schedule record of an episode: the closed-loop fields only where they are set (so a
+    store collected before they existed still matches its schedule)."""
+    return {k: v for k, v in asdict(spec).items()
+            if k not in _SPEC_DEFAULTS or v != _SPEC_DEFAULTS[k]}
 
 
 def _race_settings(config) -> dict:
@@ -82,20 +130,63 @@ def _worker_env(env_controller: str):
 
 
 def make_actor(spec: EpisodeSpec, difficulty: int):
-    """The actor of a scheduled episode: the coach (drift, noise) or the game AI."""
+    """The actor of a scheduled episode: the coach (drift, noise), the game AI, or a trained
+    learner mixed with the coach (DAgger's beta), the coach's actions recorded as labels."""
     from jaxkart import actors
 
     if spec.controller == "ai":
         return actors.GameAIActor(difficulty=difficulty)
-    return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
+    coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
+    if spec.controller == "coach":
+        return coach
+    return actors.MixtureActor(coach, _learner(spec.learner), beta=spec.beta)
 
 
-def episode_meta(actor, result, spec_meta: dict, settings: dict) -> dict:
+def _learner(learner: str):
+    """The actor of "dt:<workdir>" or "planner:<workdir>", loaded once per worker process."""
+    cache = _WORKER.setdefault("learners", {})
+    if learner not in cache:
+        from jaxkart import actors, checkpoints, workers
+
+        kind, _, workdir = learner.partition(":")
+        try:
+            config, variables = checkpoints.load_for_inference(workdir, "best")
+        except Exception as e:  # noqa: BLE001 (a missing or incompatible checkpoint)
+            raise workers.FatalTaskError(f"learner {learner}: {e}") from None
+        from jaxkart.evaluate import _checkpoint_step
+
+        step = _checkpoint_step(Path(workdir), "best")
+        if kind == "dt":
+            from jaxkart import policy
+
+            pol = policy.make_policy_fn(config, variables, target_return=0.0,
+                                        max_steps=int(_WORKER["settings"]["max_steps"]))
+            cache[learner] = actors.PolicyActor(pol, {"workdir": workdir, "step": step})
+        else:
+            from jaxkart import planner
+
+            cache[learner] = actors.PlannerActor(planner.make_planner_fn(config, variables),
+                                                 {"workdir": workdir, "step": step})
+    return cache[learner]
+
+
+def episode_meta(actor, result, spec: EpisodeSpec, settings: dict) -> dict:
     """The meta.json of a recorded episode (rollout.EpisodeResult) in the store's layout."""
     record = result.record
-    meta = dict(actor.describe(), **spec_meta, **settings, finished=record["finished"],
-                rescues=record["rescues"], distance=record["distance"],
-                finish_time=record["finish_time"], truncated=record["truncated"])
+    description = actor.describe()
+    if description.get("controller") == "mixture":  # flat keys for filters and statistics
+        expert = description.pop("expert")
+        description.update(drift=expert["drift"], noise_level=expert["noise_level"],
+                           learner=spec.learner, round=spec.round,
+                           learner_checkpoint=description.pop("learner"),
+                           expert_share=float(np.mean(result.arrays["expert_acted"])))
+        if spec.target_return is not None:
+            description["target_return"] = spec.target_return
+        description["perturb_steps"] = record["perturb_steps"]
+    meta = dict(description, seed=spec.seed, index=spec.index, **settings,
+                finished=record["finished"], rescues=record["rescues"],
+                distance=record["distance"], finish_time=record["finish_time"],
+                truncated=record["truncated"])
     meta["return"] = float(np.sum(result.arrays["rewards"].astype(np.float64)))
     return meta
 
@@ -103,13 +194,17 @@ def episode_meta(actor, result, spec_meta: dict, settings: dict) -> dict:
 def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
     """Plays one scheduled episode and writes it to the store; returns its metadata."""
     from jaxkart import rollout, workers
+    from jaxkart.evaluate import perturbation
 
     settings = _WORKER["settings"]
     actor = make_actor(spec, settings["difficulty"])
     env = _worker_env(actor.env_controller)
-    result = rollout.run_episode(env, actor, seed=spec.seed, record=True,
+    steers = (perturbation(spec.seed, spec.perturb_max_steps)
+              if spec.perturb_max_steps > 0 else None)
+    result = rollout.run_episode(env, actor, seed=spec.seed, target_return=spec.target_return,
+                                 steer_perturbation=steers, record=True,
                                  progress=workers.report)
-    meta = episode_meta(actor, result, dict(seed=spec.seed, index=spec.index), settings)
+    meta = episode_meta(actor, result, spec, settings)
     name = episode_store.episode_name(spec.index)
     try:
         episode_store.write_episode(store_dir, name, result.arrays, meta)
@@ -124,7 +219,7 @@ def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
 
 def _check_schedule(store: Path, config, specs: list[EpisodeSpec]) -> None:
     """Records the schedule in the store; refuses a store collected with a different one."""
-    record = {"race": _race_settings(config), "episodes": [asdict(s) for s in specs]}
+    record = {"race": _race_settings(config), "episodes": [spec_record(s) for s in specs]}
     path = store / SCHEDULE_FILE
     if path.exists():
         with open(path) as f:

@@ -12,6 +12,8 @@ Layout of a store (a directory)::
         rewards.npy             float32 [T]               r_t, earned by applying a_t to o_t
         returns_to_go.npy       float32 [T]               sum_{t' >= t} r_t'
         aim_points.npy          float32 [T, 2]            exact aim point at o_t (optional)
+        expert_actions.npy      float32 [T, 4]            the coach's action at o_t (closed loop)
+        expert_acted.npy        uint8   [T]               1 where the coach's action ran (closed loop)
       .episode_00001.tmp-...    an episode being written (ignored, removed on resume)
 
 Step t of an episode is aligned: a_t was chosen from o_t, and r_t is what stepping a_t earned.
@@ -61,6 +63,9 @@ ARRAY_SPECS: dict[str, tuple[np.dtype, tuple[int, ...] | None]] = {
     "rewards": (np.dtype(np.float32), ()),
     "returns_to_go": (np.dtype(np.float32), ()),
     "aim_points": (np.dtype(np.float32), (2,)),  # exact aim point at o_t (privileged; optional)
+    # Closed-loop episodes (a learner drove, the coach labelled every step; optional):
+    "expert_actions": (np.dtype(np.float32), (len(ACTION_NAMES),)),  # the coach's a_t at o_t
+    "expert_acted": (np.dtype(np.uint8), ()),  # 1 where the coach's action was executed
 }
 REQUIRED_ARRAYS = ("velocity", "rotation", "actions", "rewards", "returns_to_go")
 

@@ -1,0 +1,198 @@
+"""The actor interface, the one episode loop, and closed-loop collection (DAgger's mixture)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxkart import actors, collect, episode_store, rollout
+
+ROOT = Path(__file__).parent.parent
+
+
+class FakeEnv:
+    """A stand-in for SuperTuxKartEnv: the kart can move from step 3, the episode lasts
+    `length` steps, the reward is the executed steer (so the record shows what was executed)."""
+
+    render_images = False
+
+    def __init__(self, length=12):
+        self.length = length
+
+    def _obs(self):
+        return {"image": np.zeros((2, 2, 3), np.uint8),
+                "velocity": np.array([self.t, 0, 0], np.float32),
+                "rotation": np.zeros(4, np.float32)}
+
+    def _info(self):
+        return {"aim": np.array([0.1 * self.t, 0.0], np.float32), "steps": self.t,
+                "can_move": self.t >= 3, "return": self.ret, "finished": self.t >= self.length,
+                "rescues": 0, "distance": float(self.t), "finish_time": None}
+
+    def reset(self, seed=None):
+        self.t, self.ret = 0, 0.0
+        return self._obs(), self._info()
+
+    def step(self, action):
+        self.t += 1
+        reward = float(action["steer"])
+        self.ret += reward
+        return self._obs(), reward, self.t >= self.length, False, self._info()
+
+
+class Constant(actors.Actor):
+    def __init__(self, steer, name):
+        self.steer, self.name, self.seen = steer, name, []
+
+    def act(self, obs, info):
+        return {"steer": self.steer, "acceleration": 1.0, "drift": 0, "brake": 0}
+
+    def observe(self, executed, reward):
+        self.seen.append((executed["steer"], reward))
+
+
+def test_mixture_follows_beta_and_labels_every_step_with_the_expert():
+    shares = {}
+    for beta in (0.0, 0.5, 1.0):
+        expert, learner = Constant(1.0, "expert"), Constant(-1.0, "learner")
+        mixture = actors.MixtureActor(expert, learner, beta)
+        result = rollout.run_episode(FakeEnv(400), mixture, seed=5, record=True)
+        arrays = result.arrays
+        acted = arrays["expert_acted"].astype(bool)
+        shares[beta] = acted.mean()
+        # The executed action is the expert's exactly where the expert acted.
+        np.testing.assert_array_equal(arrays["actions"][:, 0], np.where(acted, 1.0, -1.0))
+        # The label is the expert's action on every step, whoever drove.
+        np.testing.assert_array_equal(arrays["expert_actions"][:, 0], np.ones(400))
+        # Both actors were told what was executed.
+        assert [s for s, _ in learner.seen] == list(arrays["actions"][:, 0])
+        assert [s for s, _ in expert.seen] == list(arrays["actions"][:, 0])
+    assert shares[0.0] == 0.0 and shares[1.0] == 1.0 and 0.4 < shares[0.5] < 0.6
+    # The draws come from the episode's seed: the same seed, the same episode.
+    again = rollout.run_episode(FakeEnv(400), actors.MixtureActor(
+        Constant(1.0, "e"), Constant(-1.0, "l"), 0.5), seed=5, record=True)
+    np.testing.assert_array_equal(again.arrays["expert_acted"], arrays_of(0.5, seed=5))
+    other = arrays_of(0.5, seed=6)
+    assert (other != again.arrays["expert_acted"]).any()
+
+
+def arrays_of(beta, seed):
+    mixture = actors.MixtureActor(Constant(1.0, "e"), Constant(-1.0, "l"), beta)
+    return rollout.run_episode(FakeEnv(400), mixture, seed=seed, record=True
+                               ).arrays["expert_acted"]
+
+
+def test_bad_beta_is_refused():
+    with pytest.raises(ValueError, match="beta"):
+        actors.MixtureActor(Constant(1, "e"), Constant(0, "l"), 1.5)
+
+
+def test_episode_loop_aligns_steps_and_applies_the_perturbation():
+    actor = Constant(0.25, "a")
+    result = rollout.run_episode(FakeEnv(12), actor, seed=0, record=True,
+                                 steer_perturbation=np.array([-0.5, 0.5]))
+    arrays, record = result.arrays, result.record
+    # The kart can move after step 3, so steps 3 and 4 (0-based) are perturbed.
+    assert list(arrays["actions"][:, 0]) == [0.25] * 3 + [-0.5, 0.5] + [0.25] * 7
+    assert record["perturb_steps"] == 2 and record["perturb_start"] == 3
+    # Step t holds o_t (velocity x = t) and the aim point at o_t, then a_t and r_t.
+    np.testing.assert_array_equal(arrays["velocity"][:, 0], np.arange(12))
+    np.testing.assert_allclose(arrays["aim_points"][:, 0], 0.1 * np.arange(12), rtol=1e-6)
+    np.testing.assert_array_equal(arrays["rewards"], arrays["actions"][:, 0])
+    assert [s for s, _ in actor.seen] == list(arrays["actions"][:, 0])
+    assert record["steps"] == 12 and record["finished"] and record["drift_steps"] == 0
+    assert record["actor_s"] >= 0 and record["env_s"] >= 0
+
+
+def test_schedule_learner_groups_and_their_record():
+    class Config:
+        base_seed = 100
+        schedule = [dict(controller="coach", drift=True, noise_level=0.0, episodes=1),
+                    dict(controller="learner", learner="dt:runs/x", beta=0.25,
+                         target_returns=[280, 300], perturb_max_steps=15, round=2,
+                         episodes=3)]
+
+    specs = collect.expand_schedule(Config)
+    assert [s.controller for s in specs] == ["coach", "learner", "learner", "learner"]
+    assert [s.target_return for s in specs[1:]] == [280.0, 300.0, 280.0]
+    assert specs[1].beta == 0.25 and specs[1].round == 2 and specs[1].perturb_max_steps == 15
+    # A coach episode's record has no closed-loop fields (older stores still match).
+    assert set(collect.spec_record(specs[0])) == {"index", "controller", "drift", "noise_level",
+                                                  "seed"}
+    assert collect.spec_record(specs[1])["learner"] == "dt:runs/x"
+    for bad, match in ((dict(controller="learner", learner="nope", episodes=1), "learner="),
+                       (dict(controller="learner", learner="dt:runs/x", episodes=1),
+                        "target_returns"),
+                       (dict(controller="learner", learner="planner:x", beta=2, episodes=1),
+                        "beta")):
+        Config.schedule = [bad]
+        with pytest.raises(ValueError, match=match):
+            collect.expand_schedule(Config)
+
+
+def _collect(tmp_path, store, schedule, max_steps=80, workers=1, base_seed=0):
+    path = tmp_path / f"collect_{abs(hash((str(store), schedule)))}.py"
+    path.write_text(
+        "from configs import collect_small\n"
+        "def get_config():\n"
+        "    c = collect_small.get_config()\n"
+        f"    c.store = {str(store)!r}\n"
+        f"    c.max_steps = {max_steps}\n"
+        f"    c.workers = {workers}\n"
+        f"    c.base_seed = {base_seed}\n"
+        f"    c.schedule = {schedule}\n"
+        "    return c\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "collect.py", "--config", str(path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600, env=env)
+
+
+@pytest.mark.game
+def test_closed_loop_collection_with_a_dt_learner(tmp_path, dt_workdir):
+    store = tmp_path / "dagger"
+    schedule = (f"[dict(controller='learner', learner='dt:{dt_workdir}', beta=0.5, "
+                "target_returns=[300.0], perturb_max_steps=5, round=1, episodes=2)]")
+    proc = _collect(tmp_path, store, schedule)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = episode_store.validate_store(store)
+    assert len(report["valid"]) == 2 and not report["corrupt"]
+    for episode in episode_store.EpisodeStore(store):
+        meta = episode.meta
+        assert meta["controller"] == "mixture" and meta["beta"] == 0.5 and meta["round"] == 1
+        assert meta["learner"] == f"dt:{dt_workdir}" and meta["target_return"] == 300.0
+        assert meta["learner_checkpoint"]["step"] == 1
+        acted = np.asarray(episode.array("expert_acted")).astype(bool)
+        expert = np.asarray(episode.array("expert_actions"))
+        executed = np.asarray(episode.actions)
+        assert expert.shape == (80, 4) and 0.25 < acted.mean() < 0.75
+        assert meta["expert_share"] == pytest.approx(acted.mean())
+        # Where the coach acted (and no perturbation replaced it), its label was executed.
+        start = meta["perturb_steps"] + 60  # well after the countdown and the perturbation
+        np.testing.assert_array_equal(executed[start:][acted[start:]],
+                                      expert[start:][acted[start:]])
+    # Rerun: nothing left to do, nothing rewritten.
+    again = _collect(tmp_path, store, schedule)
+    assert again.returncode == 0 and "2 done, 0 to run" in again.stdout
+
+
+@pytest.mark.game
+def test_episodes_are_bit_identical_whatever_process_collects_them(tmp_path):
+    # Every race depends on its seed alone (frames included): episode 1 collected alone in a
+    # fresh process equals episode 1 collected after episode 0 by the same worker.
+    schedule = ("[dict(controller='coach', drift=True, noise_level=1.0, episodes=1), "
+                "dict(controller='ai', episodes=1)]")
+    both = tmp_path / "both"
+    assert _collect(tmp_path, both, schedule, max_steps=70).returncode == 0
+    single = tmp_path / "single"
+    one = "[dict(controller='ai', episodes=1)]"
+    assert _collect(tmp_path, single, one, max_steps=70, base_seed=1).returncode == 0
+    a = episode_store.Episode.open(both / "episode_00001")
+    b = episode_store.Episode.open(single / "episode_00000")
+    for name in ("images", "velocity", "rotation", "actions", "rewards", "aim_points"):
+        np.testing.assert_array_equal(np.asarray(a.array(name)), np.asarray(b.array(name)),
+                                      err_msg=name)
