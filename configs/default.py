@@ -47,6 +47,9 @@ def get_config(arg=None):
     config.data.upweight_fraction = 0.0  # with data.upweight > 1: the training windows of this
     config.data.upweight = 1  # best fraction of the (kept) training episodes by return appear
     # `upweight` times per epoch, the others once (a data mix that keeps every episode)
+    config.data.action_labels = "executed"  # DT/BC targets on closed-loop episodes that hold
+    # the coach's labels: "executed" (what was done), "expert" (the coach's actions, DAgger) or
+    # "expert_steer" (the coach's steer, the rest as executed); coach episodes: their actions
     config.data.shuffle_seed = 0  # seed of the training order (reshuffled every epoch)
     config.data.window = "sliding"  # "episode": whole episodes padded to model.context_length;
     # "sliding": every K = model.context_length step window (the original DT's)

@@ -38,6 +38,10 @@ import numpy as np
 from jaxkart import episode_store
 
 SEQUENCE_KEYS = ("velocity", "rotation", "actions", "returns_to_go")
+# data.action_labels: what a DT or BC learns to output where a closed-loop episode holds the
+# coach's labels: the executed actions (the ODT way: true rewards, hindsight returns), the coach's
+# actions (DAgger), or the coach's steer only (DAgger for the steering head).
+ACTION_LABELS = ("executed", "expert", "expert_steer")
 
 
 class DataError(ValueError):
@@ -201,18 +205,24 @@ class SequenceSource(_LazyEpisodes):
 
     def __init__(self, episodes: Sequence[EpisodeRef], windows: Sequence[tuple[int, int, int]],
                  length: int, pad_side: str = "right",
-                 embeddings: Mapping[str, np.ndarray] | str | None = None):
+                 embeddings: Mapping[str, np.ndarray] | str | None = None,
+                 action_labels: str = "executed"):
         super().__init__(episodes)
         if pad_side not in ("left", "right"):
             raise DataError(f"data.pad_side must be left or right, not {pad_side!r}")
+        if action_labels not in ACTION_LABELS:
+            raise DataError(f"data.action_labels must be one of {', '.join(ACTION_LABELS)}, "
+                            f"not {action_labels!r}")
         self.windows = [tuple(map(int, w)) for w in windows]
         self.length = int(length)
         self.pad_side = pad_side
         self.embeddings = embeddings
+        self.action_labels = action_labels
 
     def __getstate__(self):
         return {"episodes": self.episodes, "windows": self.windows, "length": self.length,
-                "pad_side": self.pad_side, "embeddings": self.embeddings}
+                "pad_side": self.pad_side, "embeddings": self.embeddings,
+                "action_labels": self.action_labels}
 
     def __setstate__(self, state):
         self.__init__(**state)
@@ -251,7 +261,26 @@ class SequenceSource(_LazyEpisodes):
             example[key] = padded(episode.array(key)[start:stop], np.float32)
         example["timesteps"] = padded(np.arange(start, stop, dtype=np.int32), np.int32)
         example["mask"] = padded(np.ones(steps, bool), bool)
+        if self.action_labels != "executed":
+            example["target_actions"] = padded(
+                target_actions(episode, start, stop, self.action_labels), np.float32)
         return example
+
+
+def target_actions(episode: episode_store.Episode, start: int, stop: int,
+                   action_labels: str) -> np.ndarray:
+    """The training targets of steps [start, stop): the executed actions, or where a
+    closed-loop episode stored the coach's labels ("expert_actions"), the coach's actions
+    ("expert": all four; "expert_steer": the steer only, the rest as executed)."""
+    executed = np.asarray(episode.array("actions")[start:stop], np.float32)
+    if "expert_actions" not in episode.meta.get("arrays", ()):
+        return executed  # the coach drove: its actions are the labels
+    expert = np.asarray(episode.array("expert_actions")[start:stop], np.float32)
+    if action_labels == "expert":
+        return expert
+    out = executed.copy()
+    out[:, 0] = expert[:, 0]
+    return out
 
 
 class FrameSource(_LazyEpisodes):
@@ -416,7 +445,8 @@ def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = No
         raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")
     make = lambda episodes, windows: SequenceSource(  # noqa: E731
-        episodes, windows, length, config.data.pad_side, embeddings)
+        episodes, windows, length, config.data.pad_side, embeddings,
+        config.data.get("action_labels", "executed"))
     return Splits(make(train_episodes, train_windows), make(val_episodes, val_windows),
                   train_episodes, val_episodes)
 

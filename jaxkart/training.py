@@ -137,7 +137,8 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
     """
     mask = batch["mask"].astype(bool)
-    actions = batch["actions"].astype(jnp.float32)
+    # The targets: the executed actions, or the coach's labels (data.action_labels).
+    actions = batch.get("target_actions", batch["actions"]).astype(jnp.float32)
     per_step = {
         "steer": lambda: jnp.square(outputs["steer"] - actions[..., 0]),
         "acceleration": lambda: jnp.square(outputs["acceleration"] - actions[..., 1]),

@@ -1,0 +1,1 @@
+"""The lighthouse experiments as config files, one per stage (see jaxkart/experiment.py)."""

@@ -1,0 +1,17 @@
+"""The closed-loop experiment on lighthouse, from nothing to the final models, one stage per
+config file (configs/lighthouse/stages.py lists them):
+
+    python -m jaxkart.experiment configs/lighthouse/closed_loop.py           # all, resumable
+    python -m jaxkart.experiment configs/lighthouse/closed_loop.py --list    # the stages
+    python -m jaxkart.experiment configs/lighthouse/closed_loop.py planner_r1 eval_planner_r1
+
+Round 0 is the offline recipe (the coach's data). Then DAgger rounds for the image planner and
+Online-DT rounds for the DriftModel. The two lanes can also run side by side on two cores:
+planner_dagger.py and dt_online.py.
+"""
+
+from configs.lighthouse import stages as s
+
+
+def stages():
+    return s.base() + s.planner_lane() + s.dt_lane() + [s.report()]

@@ -1,0 +1,41 @@
+"""Stage: a closed-loop round's episodes: a learner drives, mixed with the coach by DAgger's
+beta, and the coach labels every step (its action, and the exact aim point).
+
+    python collect.py --config configs/lighthouse/dagger_collect.py:planner1
+
+"plannerN": round N of the image planner: the planner of round N-1 drives with probability
+1 - beta_N, beta_N = 0.5 ** N (DAgger's geometric schedule after beta_1 = 1, the coach's own
+data of round 0), from a random start perturbation of up to 15 steps.
+"dtN": round N of the DriftModel (the Online DT's way): round N-1's DT drives alone
+(beta 0) at several target returns around and above the evaluation's 285 (exploration by the
+return asked for, and by the start perturbation); the coach still labels every step.
+Race seeds are ones no evaluation uses (30_000 / 40_000 + 1000 N + i; evaluations: 1234 + r).
+"""
+
+from configs import collect_small
+from configs.lighthouse import dt, paths, planner
+
+EPISODES = 30
+DT_TARGETS = (270.0, 285.0, 300.0, 315.0)
+
+
+def get_config(arg="planner1"):
+    config = collect_small.get_config()
+    config.max_steps = 1000  # a learner that gets stuck: cut, but its way back is kept
+    if arg.startswith("planner"):
+        n = int(arg[len("planner"):])
+        config.store = f"{paths.DAGGER_DATA}/planner_r{n}"
+        config.base_seed = 30_000 + 1000 * n
+        config.schedule = [dict(controller="learner",
+                                learner=f"planner:{planner.workdir(n - 1)}", beta=0.5 ** n,
+                                drift=True, perturb_max_steps=15, round=n, episodes=EPISODES)]
+        return config
+    if arg.startswith("dt"):
+        n = int(arg[len("dt"):])
+        config.store = f"{paths.DAGGER_DATA}/dt_r{n}"
+        config.base_seed = 40_000 + 1000 * n
+        config.schedule = [dict(controller="learner", learner=f"dt:{dt.workdir(n - 1)}",
+                                beta=0.0, drift=True, target_returns=list(DT_TARGETS),
+                                perturb_max_steps=15, round=n, episodes=EPISODES)]
+        return config
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN or dtN")

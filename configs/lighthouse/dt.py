@@ -1,0 +1,50 @@
+"""Stage: the Decision Transformers of the lighthouse experiment, their encoder the round-0
+planner's (frozen, its embeddings cached once for all runs).
+
+    python train.py --config configs/lighthouse/dt.py:nodrift --workdir runs/paper/nodrift
+    python train.py --config configs/lighthouse/dt.py:drift_k60 --workdir runs/paper/drift_k60
+    python train.py --config configs/lighthouse/dt.py:drift_r1 --workdir runs/closed_loop/drift_r1
+    python train.py --config configs/lighthouse/dt.py:drift_r1_expert ...
+
+"nodrift": the NoDriftModel (steer only) on the no-drift set, K=20 windows, 800 steps.
+"drift_k60": the DriftModel (steer + drift) from NoDrift's best on all data, K=60, 3000 steps.
+"drift_rN": closed-loop round N (the Online DT's way): 800 more steps from round N-1's model
+on the coach's data and the DT's own episodes of rounds 1..N, with their true rewards and
+returns-to-go. "drift_rN_expert": the same, but on the DT's episodes the targets are the
+coach's labels (DAgger's way); the context keeps the executed actions.
+"""
+
+from configs import drift, nodrift
+from configs.lighthouse import paths, planner
+
+DT = dict(model__frozen_encoder=True, data__window="sliding", model__context_length=20,
+          data__batch_size=32, optim__learning_rate=3e-4, optim__warmup_steps=100,
+          optim__schedule="cosine", optim__end_learning_rate_fraction=0.1, train__steps=800,
+          train__eval_every=200, train__checkpoint_every=200, train__max_eval_batches=40,
+          train__progress_bar=False, embedding_cache=f"{paths.RUNS}/embeddings")
+
+
+def workdir(round_: int, labels: str = "executed") -> str:
+    if round_ == 0:
+        return f"{paths.RUNS}/drift_k60"
+    return f"{paths.CLOSED}/drift_r{round_}" + ("_expert" if labels != "executed" else "")
+
+
+def get_config(arg="drift_k60"):
+    if arg == "nodrift":
+        return paths.set_fields(nodrift.get_config(), data__store=paths.NODRIFT,
+                                init_encoder_from=planner.workdir(0), **DT)
+    config = paths.set_fields(drift.get_config(), data__store=f"{paths.PAPER},{paths.NODRIFT}",
+                              **dict(DT, model__context_length=60))
+    if arg == "drift_k60":
+        return paths.set_fields(config, init_from=f"{paths.RUNS}/nodrift", train__steps=3000)
+    if arg.startswith("drift_r"):
+        name = arg[len("drift_r"):]
+        expert = name.endswith("_expert")
+        n = int(name.removesuffix("_expert"))
+        labels = "expert" if expert else "executed"
+        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dt_r{r}"
+                                                 for r in range(1, n + 1)]
+        return paths.set_fields(config, data__store=",".join(stores),
+                                init_from=workdir(n - 1, labels), data__action_labels=labels)
+    raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert]")

@@ -1,0 +1,18 @@
+"""Where the lighthouse stages read and write (relative to the repository root)."""
+
+PAPER = "data/lighthouse_paper"  # configs/collect_paper.py: 150 coach episodes, drift on/off
+NODRIFT = "data/lighthouse_nodrift"  # configs/collect_nodrift.py: 150 no-drift episodes
+RUNS = "runs/paper"  # the base models (the same workdirs as scripts/paper_experiment.sh)
+CLOSED = "runs/closed_loop"  # the closed-loop rounds' models and their evaluation
+DAGGER_DATA = "data/closed_loop"  # the closed-loop rounds' episodes, one store per round
+
+
+def set_fields(config, **fields):
+    """config.a.b = v for every a__b=v (dotted paths written with __)."""
+    for dotted, value in fields.items():
+        *parents, name = dotted.split("__")
+        node = config
+        for parent in parents:
+            node = node[parent]
+        node[name] = value
+    return config

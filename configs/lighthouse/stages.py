@@ -1,0 +1,91 @@
+"""The stages of the lighthouse experiments, grouped into lanes that experiment files combine
+(closed_loop.py: all of them; planner_dagger.py and dt_online.py: one lane each, which can run
+side by side: jaxkart.experiment locks each stage, so a shared stage runs once)."""
+
+from configs.lighthouse import dt, paths, planner
+
+PLANNER_ROUNDS = 3
+DT_ROUNDS = 2
+EVAL_RUNS = 20
+EVAL_OUT = f"{paths.CLOSED}/eval"  # one evaluation directory: every row the same seeds
+DT_TARGET = 285.0  # the DriftModels' evaluation target (sessions 3-6: their best)
+
+
+def base():
+    """Round 0: the coach's data, the encoder, the planner (the offline recipe)."""
+    return [
+        dict(name="collect_paper", run="collect", config="configs/collect_paper.py"),
+        dict(name="collect_nodrift", run="collect", config="configs/collect_nodrift.py"),
+        dict(name="ae", run="train", config="configs/lighthouse/ae.py",
+             workdir=f"{paths.RUNS}/ae_rgb"),
+        dict(name="planner_mse", run="train", config="configs/lighthouse/planner.py:mse",
+             workdir=f"{paths.RUNS}/planner"),
+        dict(name="planner_r0", run="train", config="configs/lighthouse/planner.py:steer",
+             workdir=planner.workdir(0)),
+    ]
+
+
+def evaluation(name: str, controllers: list[str]) -> dict:
+    """An evaluation stage in the shared directory (a rerun plays only the new controllers)."""
+    return dict(name=name, run="evaluate",
+                args=["--controllers", ",".join(["coach", "coach_drift", "ai", *controllers]),
+                      "--runs", str(EVAL_RUNS), "--out", EVAL_OUT])
+
+
+def planner_rows(n: int) -> list[str]:
+    return [f"Planner_r{r}=planner:{planner.workdir(r)}" for r in range(n + 1)]
+
+
+def dt_rows(n: int) -> list[str]:
+    out = [f"DriftModel_r0=dt:{dt.workdir(0)}#target={DT_TARGET:g}"]
+    for r in range(1, n + 1):
+        out += [f"DriftModel_r{r}=dt:{dt.workdir(r)}#target={DT_TARGET:g}",
+                f"DriftModel_r{r}_expert=dt:{dt.workdir(r, 'expert')}#target={DT_TARGET:g}"]
+    return out
+
+
+def report():
+    """Every row of both lanes in one table (plays nothing new once the lanes are done)."""
+    return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS))
+
+
+def planner_lane():
+    """DAgger for the image planner: it drives (mixed with the coach), the coach labels every
+    frame with the exact aim point, the data aggregates, the planner retrains."""
+    rows = planner_rows
+    out = [evaluation("eval_planner_r0", rows(0))]
+    for n in range(1, PLANNER_ROUNDS + 1):
+        out += [
+            dict(name=f"collect_planner_r{n}", run="collect",
+                 config=f"configs/lighthouse/dagger_collect.py:planner{n}"),
+            dict(name=f"planner_r{n}", run="train",
+                 config=f"configs/lighthouse/planner.py:dagger{n}", workdir=planner.workdir(n)),
+            evaluation(f"eval_planner_r{n}", rows(n)),
+        ]
+    return out
+
+
+def dt_lane():
+    """The DriftModel offline (round 0), then the Online DT's rounds: it drives at several
+    targets, its episodes join the data with their true returns, training continues; beside
+    it the same rounds trained on the coach's labels (drift_rN_expert)."""
+    rows = dt_rows
+    out = [
+        dict(name="nodrift", run="train", config="configs/lighthouse/dt.py:nodrift",
+             workdir=f"{paths.RUNS}/nodrift"),
+        dict(name="drift_r0", run="train", config="configs/lighthouse/dt.py:drift_k60",
+             workdir=dt.workdir(0)),
+        evaluation("eval_dt_r0", rows(0)),
+    ]
+    for n in range(1, DT_ROUNDS + 1):
+        out += [
+            dict(name=f"collect_dt_r{n}", run="collect",
+                 config=f"configs/lighthouse/dagger_collect.py:dt{n}"),
+            dict(name=f"drift_r{n}", run="train", config=f"configs/lighthouse/dt.py:drift_r{n}",
+                 workdir=dt.workdir(n)),
+            dict(name=f"drift_r{n}_expert", run="train",
+                 config=f"configs/lighthouse/dt.py:drift_r{n}_expert",
+                 workdir=dt.workdir(n, "expert")),
+            evaluation(f"eval_dt_r{n}", rows(n)),
+        ]
+    return out

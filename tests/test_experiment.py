@@ -1,0 +1,155 @@
+"""Experiments as config files: the lighthouse stages load, validate and chain correctly."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxkart import collect, experiment, training
+
+ROOT = Path(__file__).parent.parent
+EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_dagger.py",
+               "configs/lighthouse/dt_online.py"]
+
+
+def load_config(spec: str):
+    """A stage's config file[:arg], as ml_collections' config flag loads it."""
+    path, _, arg = spec.partition(":")
+    namespace = {}
+    code = compile(Path(ROOT / path).read_text(), path, "exec")
+    exec(code, namespace)  # noqa: S102 (the project's own config files)
+    return namespace["get_config"](arg) if arg else namespace["get_config"]()
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS)
+def test_every_stage_config_loads_and_validates(path):
+    stages = experiment.load_stages(ROOT / path)
+    for stage in stages:
+        if stage["run"] == "train":
+            training.validate_config(load_config(stage["config"]))
+        elif stage["run"] == "collect":
+            collect.expand_schedule(load_config(stage["config"]))
+
+
+def test_rounds_chain_and_never_use_evaluation_seeds():
+    stages = {s["name"]: s for s in experiment.load_stages(ROOT / EXPERIMENTS[0])}
+    eval_seeds = set(range(1234, 1234 + 20))
+    seen_seeds = set()
+    for name, stage in stages.items():
+        if stage["run"] != "collect":
+            continue
+        specs = collect.expand_schedule(load_config(stage["config"]))
+        seeds = {s.seed for s in specs}
+        assert not seeds & eval_seeds, name
+        assert not seeds & seen_seeds, f"{name} reuses another store's seeds"
+        seen_seeds |= seeds
+    # Round n's rollouts are driven by round n-1's model, and round n trains from it.
+    for n in (1, 2, 3):
+        rollout = collect.expand_schedule(load_config(stages[f"collect_planner_r{n}"]["config"]))
+        previous = stages["planner_r0" if n == 1 else f"planner_r{n - 1}"]["workdir"]
+        assert rollout[0].learner == f"planner:{previous}"
+        assert rollout[0].beta == pytest.approx(0.5 ** n)
+        config = load_config(stages[f"planner_r{n}"]["config"])
+        assert config.init_from == previous
+        stores = config.data.store.split(",")
+        assert stores[0] == "data/lighthouse_paper" and len(stores) == n + 1
+    for n in (1, 2):
+        rollout = collect.expand_schedule(load_config(stages[f"collect_dt_r{n}"]["config"]))
+        assert rollout[0].beta == 0.0 and len({s.target_return for s in rollout}) > 1
+        executed = load_config(stages[f"drift_r{n}"]["config"])
+        expert = load_config(stages[f"drift_r{n}_expert"]["config"])
+        assert executed.data.action_labels == "executed"
+        assert expert.data.action_labels == "expert"
+        assert executed.data.store == expert.data.store  # the same episodes, other labels
+
+
+def test_cli_lists_dry_runs_and_refuses_unknown_stages():
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "jaxkart.experiment", *a], cwd=ROOT, capture_output=True,
+        text=True, timeout=120)
+    listed = run(EXPERIMENTS[0], "--list")
+    assert listed.returncode == 0 and "planner_r1" in listed.stdout
+    dry = run(EXPERIMENTS[0], "--dry_run", "planner_r1", "eval_planner_r1")
+    assert dry.returncode == 0
+    lines = dry.stdout.strip().splitlines()
+    assert lines[0].startswith("python train.py --config configs/lighthouse/planner.py:dagger1")
+    assert lines[1].startswith("python evaluate.py --controllers")
+    bad = run(EXPERIMENTS[0], "no_such_stage")
+    assert bad.returncode == 2 and "unknown stage(s) no_such_stage" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+    missing = run("configs/lighthouse/nope.py")
+    assert missing.returncode == 2 and "no experiment file" in missing.stderr
+
+
+def test_a_stage_held_by_another_run_is_waited_for(tmp_path, monkeypatch):
+    monkeypatch.setattr(experiment, "LOCK_DIR", tmp_path / "locks")
+    stage = dict(name="x", run="train", workdir="runs/x", config="c.py")
+    order = []
+    first = experiment.hold_lock(stage)
+
+    def second():
+        with experiment.hold_lock(stage):
+            order.append("second")
+
+    thread = threading.Thread(target=second)
+    thread.start()
+    time.sleep(0.3)
+    order.append("first done")
+    first.close()
+    thread.join(timeout=10)
+    assert order == ["first done", "second"]
+    # Different workdirs do not wait for each other.
+    other = dict(stage, workdir="runs/y")
+    assert experiment.lock_key(other) != experiment.lock_key(stage)
+
+
+def test_action_labels_pick_the_coach_labels_on_closed_loop_episodes(tmp_path):
+    from conftest import write_synthetic_store
+    from jaxkart import episode_store, input_pipeline
+
+    store = write_synthetic_store(tmp_path / "s", num_episodes=2, min_steps=8, max_steps=8)
+    # A closed-loop episode: the coach's labels differ from the executed actions.
+    executed = np.zeros((8, 4), np.float32)
+    expert = np.stack([np.linspace(-1, 1, 8), np.ones(8), np.ones(8), np.zeros(8)],
+                      1).astype(np.float32)
+    arrays = dict(images=np.zeros((8, 96, 128, 3), np.uint8),
+                  velocity=np.zeros((8, 3), np.float32), rotation=np.zeros((8, 4), np.float32),
+                  actions=executed, rewards=np.ones(8, np.float32),
+                  aim_points=np.zeros((8, 2), np.float32), expert_actions=expert,
+                  expert_acted=np.zeros(8, np.uint8))
+    episode_store.write_episode(store, "episode_00009", arrays, {"drift": True, "return": 8.0})
+    refs = input_pipeline.list_episodes(str(store))
+    ref = [r for r in refs if r.name == "episode_00009"]
+    coach_ref = [r for r in refs if r.name != "episode_00009"][:1]
+    for labels, want in (("executed", executed), ("expert", expert)):
+        source = input_pipeline.SequenceSource(ref, [(0, 0, 8)], 8, action_labels=labels)
+        example = source[0]
+        np.testing.assert_array_equal(example["actions"], executed)  # the context: executed
+        np.testing.assert_array_equal(example.get("target_actions", example["actions"]), want)
+    steer_only = input_pipeline.SequenceSource(ref, [(0, 0, 8)], 8,
+                                               action_labels="expert_steer")[0]
+    np.testing.assert_array_equal(steer_only["target_actions"][:, 0], expert[:, 0])
+    np.testing.assert_array_equal(steer_only["target_actions"][:, 1:], executed[:, 1:])
+    # A coach episode (no labels stored): its own actions are the targets.
+    coach = input_pipeline.SequenceSource(coach_ref, [(0, 0, 8)], 8, action_labels="expert")[0]
+    np.testing.assert_array_equal(coach["target_actions"], coach["actions"])
+    with pytest.raises(input_pipeline.DataError, match="action_labels"):
+        input_pipeline.SequenceSource(ref, [(0, 0, 8)], 8, action_labels="nope")
+
+
+def test_dt_loss_uses_the_target_actions():
+    import jax.numpy as jnp
+
+    outputs = {"steer": jnp.zeros((1, 4)), "acceleration": jnp.zeros((1, 4)),
+               "drift_logit": jnp.zeros((1, 4)), "brake_logit": jnp.zeros((1, 4))}
+    batch = {"actions": jnp.zeros((1, 4, 4)), "mask": jnp.ones((1, 4), bool)}
+    plain, _ = training.dt_loss_sums(outputs, batch, ("steer",))
+    labelled, _ = training.dt_loss_sums(
+        outputs, dict(batch, target_actions=jnp.ones((1, 4, 4))), ("steer",))
+    assert float(plain["steer"]) == 0.0 and float(labelled["steer"]) == 4.0
