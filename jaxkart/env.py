@@ -103,7 +103,8 @@ class SuperTuxKartEnv(gym.Env):
         compare controllers at one difficulty only.
       kart: kart model name (None: the game's default).
       rescue: rescue a stuck kart (speed < 1 m/s for more than 30 steps after the start or the
-        last rescue), as the reference environment did; the agent never rescues itself.
+        last rescue), as the reference environment did; the agent never rescues itself. The
+        game AI (controller="ai") rescues itself, so this applies to "agent" only.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -190,17 +191,16 @@ class SuperTuxKartEnv(gym.Env):
             raise RuntimeError("step() before reset()")
         pystk2 = self._pystk2
         kart = self._state.karts[0]
-        rescue_now = self._should_rescue(kart)
         game_clock.advance(STEP_SIZE)  # the scenery's animations move with the game's steps
         if self.controller == "ai":
-            if rescue_now:
-                self._race.step(pystk2.Action(rescue=True))
-            else:
-                self._race.step()
+            # The game's AI rescues itself when it is stuck (SkiddingAI); a race without a
+            # player-controlled kart takes no action from us, not even a rescue (pystk2:
+            # "Expected 0 actions, got 1").
+            self._race.step()
             taken = self._race.get_kart_action(0)
             ai_action = _action_dict(taken)
         else:
-            self._race.step(self._to_pystk_action(action, rescue_now))
+            self._race.step(self._to_pystk_action(action, self._should_rescue(kart)))
             ai_action = None
         self._steps += 1
         self._state.update()

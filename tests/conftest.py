@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
+from pathlib import Path
 
-from jaxkart import episode_store
+# One persistent XLA compilation cache for the tests and every process they start (train.py,
+# evaluation and collection workers inherit the environment): a program compiled once is not
+# compiled again by the next fresh process. Set before anything imports JAX.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path.home() / ".cache" / "jaxkart" / "jax_compilation_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxkart import episode_store  # noqa: E402
 
 
 def write_synthetic_store(store_dir, num_episodes=6, min_steps=20, max_steps=40,
