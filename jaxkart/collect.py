@@ -116,6 +116,10 @@ _WORKER: dict = {}
 
 
 def _worker_init(settings: dict) -> None:
+    import warnings
+
+    # A learner's worker runs JAX; Xvfb's start (fork + exec) then warns for nothing.
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     _WORKER.update(settings=settings, envs={})
 
 
@@ -217,26 +221,126 @@ def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
 # --- main side -------------------------------------------------------------------------------
 
 
+DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
+
+
+def _check_config(config) -> list[EpisodeSpec]:
+    """Refuses (ValueError, one line naming the field) a config that cannot be collected;
+    returns its schedule. Reads the track list from the game's assets, starts no game."""
+    from jaxkart import env
+
+    def integer(name, low):
+        value = config.get(name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"config.{name} must be an integer >= {low}, not {value!r}")
+
+    store = config.get("store")
+    if not isinstance(store, str) or not store.strip():
+        raise ValueError(f"config.store must be the store directory, not {store!r}: set "
+                         f"--config.store=PATH")
+    if Path(store).exists() and not Path(store).is_dir():
+        raise ValueError(f"--config.store {store} is a file, not a store directory; give "
+                         f"a directory (created if missing)")
+    for name, low in (("laps", 1), ("max_steps", 1), ("workers", 0), ("base_seed", 0)):
+        integer(name, low)
+    if config.get("difficulty") not in DIFFICULTIES or isinstance(config.difficulty, bool):
+        raise ValueError(f"config.difficulty must be one of "
+                         f"{', '.join(map(str, DIFFICULTIES))}, not {config.get('difficulty')!r}")
+    if not isinstance(config.get("render"), bool):
+        raise ValueError(f"config.render must be True or False, not {config.get('render')!r}")
+    tracks = env.list_tracks()
+    if config.get("track") not in tracks:
+        raise ValueError(f"unknown track {config.get('track')!r} (config.track); valid tracks: "
+                         f"{', '.join(tracks)}")
+    try:
+        specs = expand_schedule(config)
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"config.schedule: every group needs controller=... and episodes=N "
+                         f"({type(e).__name__}: {e})") from None
+    if not specs:
+        raise ValueError("config.schedule holds no episodes: give groups with episodes=N > 0")
+    return specs
+
+
+def _episode_mismatch(meta: dict, spec: EpisodeSpec | None, race: dict) -> str | None:
+    """How a stored episode's meta.json differs from the scheduled episode (None: it matches)."""
+    if spec is None:
+        return "it is not in the schedule"
+    expected = {"index": spec.index, "seed": spec.seed, **race}
+    if spec.controller in ("coach", "ai"):
+        expected["controller"] = spec.controller
+    if spec.controller == "coach":
+        expected.update(drift=spec.drift, noise_level=spec.noise_level)
+    if spec.controller == "learner":
+        expected.update(learner=spec.learner, round=spec.round)
+    for key, value in expected.items():
+        if key in meta and meta[key] != value:
+            return f"{key}={meta[key]!r}, the schedule says {value!r}"
+    return None
+
+
+def _check_episodes(store: Path, specs: list[EpisodeSpec], race: dict,
+                    compare: bool) -> None:
+    """Refuses a store holding corrupt episodes, or (compare: no collection.json records its
+    schedule) episodes that the schedule would not collect. Reads only; writes nothing."""
+    names = episode_store.finished_episode_names(store)
+    corrupt = {}
+    for name in names:
+        problems = episode_store.check_episode(store / name)
+        if problems:
+            corrupt[name] = problems[0]
+    if corrupt:
+        shown = ", ".join(f"{name} ({problem})" for name, problem in list(corrupt.items())[:3])
+        more = f" and {len(corrupt) - 3} more" if len(corrupt) > 3 else ""
+        raise ValueError(
+            f"{store} holds {len(corrupt)} corrupt episode(s): {shown}{more}; move them out of "
+            f"the store (python collect.py --validate {store} lists them), then rerun the same "
+            f"command to collect them again")
+    if not compare:
+        return
+    by_name = {episode_store.episode_name(spec.index): spec for spec in specs}
+    for name in names:
+        meta = episode_store.read_meta(store / name)
+        problem = _episode_mismatch(meta, by_name.get(name), race)
+        if problem:
+            raise ValueError(
+                f"{store} has no {SCHEDULE_FILE} and its {name} was not collected by this "
+                f"schedule ({problem}); rerun with the config that collected it, or use "
+                f"another --config.store")
+
+
 def _check_schedule(store: Path, config, specs: list[EpisodeSpec]) -> None:
-    """Records the schedule in the store; refuses a store collected with a different one."""
+    """Records the schedule in the store; refuses a store collected with a different one, and a
+    store with corrupt episodes (nothing is written then)."""
     record = {"race": _race_settings(config), "episodes": [spec_record(s) for s in specs]}
     path = store / SCHEDULE_FILE
     if path.exists():
-        with open(path) as f:
-            old = json.load(f)
+        try:
+            with open(path) as f:
+                old = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ValueError(
+                f"{path} cannot be read ({' '.join(str(e).split())}); it records the store's "
+                f"schedule: restore it, or delete it to have it rewritten from this config if "
+                f"that is the config that collected the store") from None
         if old != record:
             raise SystemExit(
                 f"error: {store} was collected with a different schedule or race settings "
                 f"({path}); use another --config.store, or delete the store to start over")
+        _check_episodes(store, specs, record["race"], compare=False)
         return
+    _check_episodes(store, specs, record["race"], compare=True)
     fileio.write_json(path, record)
 
 
 def collect(config) -> dict:
-    """Runs the schedule of `config` until every episode is in the store; returns a summary."""
+    """Runs the schedule of `config` until every episode is in the store; returns a summary.
+
+    Everything is checked before anything is written: the config's fields, the track, the
+    store's schedule and its episodes (ValueError, one line)."""
     from tqdm import tqdm
 
-    specs = expand_schedule(config)
+    specs = _check_config(config)
     store = Path(config.store)
     _check_schedule(store, config, specs)
     removed = episode_store.remove_partial_episodes(store)
@@ -296,10 +400,24 @@ def print_validation(store_dir: str) -> int:
         print(f"  partial {name} (an interrupted write; collect removes it on resume)")
     schedule = Path(store_dir) / SCHEDULE_FILE
     if schedule.exists():
-        with open(schedule) as f:
-            expected = len(json.load(f)["episodes"])
+        try:
+            with open(schedule) as f:
+                record = json.load(f)
+            expected = len(record["episodes"])
+            max_steps = record["race"]["max_steps"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            print(f"error: {schedule} cannot be read ({type(e).__name__}: "
+                  f"{' '.join(str(e).split())}); it records the store's schedule: restore it, or "
+                  f"delete it and rerun collect.py with the config that collected the store",
+                  file=sys.stderr)
+            return 1
         missing = expected - len(report["valid"]) - len(report["corrupt"])
         print(f"  schedule: {expected} episodes, {max(missing, 0)} not collected yet")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            print(f"error: {schedule} records max_steps={max_steps!r}: its episodes stop after "
+                  f"one step; recollect into another store with --config.max_steps >= 1",
+                  file=sys.stderr)
+            return 1
     return 1 if report["corrupt"] or report["partial"] else 0
 
 

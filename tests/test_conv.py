@@ -241,7 +241,7 @@ def test_masked_encoder_impls_agree():
 @pytest.mark.slow
 def test_decision_transformer_impls_agree():
     """A small DT trained end to end: outputs and every gradient."""
-    from tests.test_models import random_batch, tiny_config
+    from tests.conftest import random_batch, tiny_config
 
     batch = random_batch(tiny_config(), 2, 5)
     variables = models.init_variables(tiny_config(conv_impl="xla"), jax.random.key(0))

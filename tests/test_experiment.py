@@ -111,6 +111,7 @@ def test_a_stage_held_by_another_run_is_waited_for(tmp_path, monkeypatch):
 
 def test_action_labels_pick_the_coach_labels_on_closed_loop_episodes(tmp_path):
     from conftest import write_synthetic_store
+
     from jaxkart import episode_store, input_pipeline
 
     store = write_synthetic_store(tmp_path / "s", num_episodes=2, min_steps=8, max_steps=8)

@@ -11,46 +11,7 @@ import optax
 import pytest
 
 from jaxkart import episode_store, models
-from tests.conftest import write_synthetic_store
-
-
-def tiny_config(**overrides):
-    """A model small enough to compile and train in seconds on 2 CPU cores."""
-    cfg = models.default_model_config()
-    cfg.image_shape = (32, 32, 3)
-    cfg.encoder_channels = (4, 8, 8, 16)
-    cfg.stem_channels = 4
-    cfg.image_embed_dim = 16
-    cfg.feature_dim = 16
-    cfg.embed_dim = 16
-    cfg.n_layers = 2
-    cfg.n_heads = 2
-    cfg.mlp_dim = 32
-    cfg.max_timestep = 64
-    cfg.context_length = 12
-    cfg.rtg_scale = 10.0
-    cfg.update(overrides)
-    return cfg
-
-
-def random_batch(cfg, b, t, seed=0):
-    """A random DT batch [b, t] of the real dtypes, every step real."""
-    rng = np.random.default_rng(seed)
-    batch = {
-        "images": rng.integers(0, 256, (b, t, *cfg.image_shape), dtype=np.uint8),
-        "velocity": rng.normal(0, 10, (b, t, 3)).astype(np.float32),
-        "rotation": rng.normal(0, 1, (b, t, 4)).astype(np.float32),
-        "actions": np.concatenate([rng.uniform(-1, 1, (b, t, 2)),
-                                   rng.integers(0, 2, (b, t, 2))], -1).astype(np.float32),
-        "returns_to_go": rng.normal(50, 20, (b, t)).astype(np.float32),
-        "timesteps": np.tile(np.arange(t, dtype=np.int32), (b, 1)),
-        "mask": np.ones((b, t), bool),
-    }
-    if cfg.frozen_encoder:
-        batch["image_embeddings"] = rng.normal(0, 1, (b, t, cfg.image_embed_dim)).astype(
-            np.float32)
-        del batch["images"]
-    return batch
+from tests.conftest import random_batch, tiny_config, write_synthetic_store
 
 
 class Tiny:

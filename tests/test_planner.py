@@ -197,7 +197,7 @@ def test_bad_planner_workdir_is_one_line(tmp_path):
 
 @pytest.mark.game
 @pytest.mark.slow
-def test_planner_drives_in_the_game(workdir, tmp_path):
+def test_planner_runs_the_protocol_in_the_game(workdir, tmp_path):
     out = tmp_path / "eval"
     # Two rendered episodes each (run 0 and the unperturbed lap), 60 steps: 240 steps in all.
     run = evaluate_py("--controllers", f"tiny=planner:{workdir},nd=planner_nodrift:{workdir}",
@@ -216,6 +216,11 @@ def test_planner_drives_in_the_game(workdir, tmp_path):
         assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
                                                  60 - perturbed["perturb_start"])
         assert unperturbed["perturb_steps"] == 0
+        # The planner acts: its heuristic's drift is off for nd, and it decides every step
+        # but the perturbation's.
+        assert record["drift_steps"] is not None
+        if name == "nd":
+            assert perturbed["drift_steps"] == unperturbed["drift_steps"] == 0
         assert perturbed["distance"] != unperturbed["distance"] or \
             perturbed["return"] != unperturbed["return"]
     controllers = json.loads((out / "evaluation.json").read_text())["controllers"]

@@ -4,7 +4,6 @@ at a per-step cost that does not grow with the step number."""
 from __future__ import annotations
 
 import functools
-import time
 
 import jax
 import ml_collections
@@ -12,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxkart import models, policy
-from tests.test_models import tiny_config
+from tests.conftest import tiny_config
 
 
 def experiment_config(**model_overrides):
@@ -198,7 +197,9 @@ def test_compiles_once_across_episodes(kv_setup):
     pol.reset(target_return=10.0)
     run_episode(pol, observations[:2])
     assert pol.num_traces == 1
-    assert pol.returns_to_go != 10.0  # observe() lowered it
+    # observe() lowered the target by exactly the two rewards run_episode gave.
+    rewards = np.random.default_rng(1).uniform(-1, 3, 2)
+    assert pol.returns_to_go == pytest.approx(10.0 - rewards.sum(), abs=1e-9)
 
 
 def test_naive_policy_matches(kv_setup):
@@ -223,21 +224,22 @@ def run_episode_naive(pol, observations, seed):
 
 
 @pytest.mark.parametrize("context_length", [400, 8])
-def test_per_step_latency_is_flat(context_length):
-    """Step ~200 costs about what step ~5 costs (kv cache, and K window)."""
+def test_per_step_cost_does_not_grow(context_length):
+    """Step ~200 runs the same compiled program on the same shapes as step ~5 (kv cache, and
+    K window): the cost per step cannot grow with the step number. (Its wall-clock latency is
+    the bench's to measure: python -m jaxkart.bench --parts policy.)"""
     config = experiment_config(context_length=context_length)
     variables = trained_like_variables()
     pol = policy.make_policy_fn(config, variables, target_return=100.0, max_steps=300)
     obs = random_observations(config.model, 1)[0]
-    latencies = []
-    for _ in range(215):
-        start = time.perf_counter()
+    shapes = {}
+    for t in range(215):
         pol.act(obs)
-        latencies.append(time.perf_counter() - start)
         pol.observe(1.0)
-    early, late = np.median(latencies[3:15]), np.median(latencies[200:215])
-    assert late < 3 * early + 1e-3, (early, late)
-    assert pol.num_traces == 1
+        if t in (5, 200):
+            shapes[t] = jax.tree.map(lambda x: (x.shape, x.dtype), pol._state)
+    assert shapes[5] == shapes[200]
+    assert pol.num_traces == 1 and pol.t == 215
 
 
 def test_policy_from_checkpoint(kv_setup, monkeypatch, tmp_path):
