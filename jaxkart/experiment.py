@@ -26,6 +26,7 @@ import argparse
 import fcntl
 import hashlib
 import importlib.util
+import json
 import shlex
 import subprocess
 import sys
@@ -82,6 +83,16 @@ def command(stage: dict, python: str = sys.executable) -> list[str]:
 
 
 LOCK_DIR = ROOT / "runs" / ".experiment_locks"
+TIMES_FILE = ROOT / "runs" / "experiment_times.jsonl"  # one line per stage run: its wall time
+
+
+def log_stage(stage: dict, began: float, seconds: float, code: int) -> None:
+    """Appends a stage run's wall time to TIMES_FILE (a rerun of a finished stage logs its
+    quick check: the report takes each stage's longest run)."""
+    TIMES_FILE.parent.mkdir(parents=True, exist_ok=True)
+    with open(TIMES_FILE, "a") as f:
+        f.write(json.dumps({"stage": stage["name"], "run": stage["run"], "began": round(began),
+                            "seconds": round(seconds, 1), "exit": code}) + "\n")
 
 
 def lock_key(stage: dict) -> str:
@@ -146,9 +157,11 @@ def main(argv=None) -> int:
         print(f"== [{i + 1}/{len(stages)}] {stage['name']}: {line}", flush=True)
         start = time.monotonic()
         with hold_lock(stage):
+            began = time.time()
             code = subprocess.call(cmd, cwd=ROOT)
-        print(f"== {stage['name']}: exit {code} after {time.monotonic() - start:.0f} s",
-              flush=True)
+            seconds = time.monotonic() - start
+        print(f"== {stage['name']}: exit {code} after {seconds:.0f} s", flush=True)
+        log_stage(stage, began, seconds, code)
         if code != 0:
             print(f"experiment: error: stage {stage['name']} failed (exit {code}); fix it and "
                   "rerun the same command: finished work is kept", file=sys.stderr)
