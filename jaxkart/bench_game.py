@@ -78,27 +78,18 @@ def speed(laps_seed: int = 0, workers: int = 2, max_steps: int = 1500) -> dict:
     one = _in_subprocess(controller="coach", seed=laps_seed, render=True, max_steps=max_steps)
     none = _in_subprocess(controller="coach", seed=laps_seed, render=False, max_steps=max_steps)
     with tempfile.TemporaryDirectory() as tmp:
-        config = Path(tmp) / "bench_collect.py"
-        config.write_text(
-            "from configs import collect_small\n"
-            "def get_config():\n"
-            "    c = collect_small.get_config()\n"
-            f"    c.store = {str(Path(tmp) / 'store')!r}\n"
-            f"    c.workers = {workers}\n"
-            f"    c.max_steps = {max_steps}\n"
-            f"    c.schedule = [dict(controller='coach', drift=False, noise_level=0.0, "
-            f"episodes={workers})]\n"
-            "    return c\n")
-        root = Path(__file__).resolve().parent.parent
-        start = time.perf_counter()
-        proc = subprocess.run([sys.executable, "collect.py", "--config", str(config)], cwd=root,
-                              capture_output=True, text=True, check=False,
-                              env={**__import__("os").environ, "PYTHONPATH": str(root)})
-        wall = time.perf_counter() - start
-        if proc.returncode != 0:
-            raise RuntimeError(f"collector failed: {proc.stderr[-2000:]}")
+        from configs import collect_small
+        from jaxkart import collect
         from jaxkart.episode_store import validate_store
 
+        config = collect_small.get_config()
+        config.store = str(Path(tmp) / "store")
+        config.workers, config.max_steps = workers, max_steps
+        config.schedule = [dict(controller="coach", drift=False, noise_level=0.0,
+                                episodes=workers)]
+        start = time.perf_counter()
+        collect.collect(config)  # the parallel collector itself, in-process
+        wall = time.perf_counter() - start
         frames = validate_store(Path(tmp) / "store")["steps"]
     return {
         "rendered_one_env_fps": one["steps"] / one["seconds"],

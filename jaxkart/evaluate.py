@@ -83,6 +83,7 @@ CONTROLLER_HELP = ("use coach, coach_drift, ai, "
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 STAT_NAMES = ("mean", "median", "std", "max", "min", "range")
+DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
 class EvaluationError(RuntimeError):
@@ -141,6 +142,24 @@ class ControllerSpec:
 
     def effective_target_return(self, protocol: Protocol) -> float:
         return protocol.target_return if self.target_return is None else self.target_return
+
+
+def repo_relative(path) -> str:
+    """A workdir as results record it: relative to the current directory (the repository) when
+    it lies inside it, else absolute; so results do not name the machine they ran on."""
+    absolute = Path(path).absolute()
+    try:
+        return absolute.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return str(absolute)
+
+
+def _same_paths(described: dict) -> dict:
+    """A controller's description with its workdir resolved (an evaluation recorded with the
+    absolute path matches the same workdir named relatively)."""
+    if "workdir" not in described:
+        return described
+    return dict(described, workdir=str(Path(described["workdir"]).absolute().resolve()))
 
 
 def safe_name(name: str) -> str:
@@ -208,7 +227,7 @@ def parse_controller(text: str) -> ControllerSpec:
     if drift_threshold is not None and not named:
         name += f"#drift_threshold={drift_threshold:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
-                          workdir=str(Path(workdir).absolute()), which=which,
+                          workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
                           drift_threshold=drift_threshold)
 
@@ -466,7 +485,7 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
                               f"evaluation); refusing to write into it: use another --out")
     for spec in specs:
         old_spec = record["controllers"].get(spec.name)
-        if old_spec is not None and old_spec != spec.describe():
+        if old_spec is not None and _same_paths(old_spec) != _same_paths(spec.describe()):
             raise EvaluationError(
                 f"controller {spec.name!r} was evaluated in {out} as {old_spec}, now it is "
                 f"{spec.describe()}; use another --out, or another name (NAME=<kind>:<workdir>)")
@@ -520,6 +539,7 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
     if task != "dt":
         raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
                               f"model, not a Decision Transformer; {hint}")
+    _check_finite(spec, variables, hint)
     model_config = config.model
     if int(model_config.max_timestep) < protocol.max_steps:
         raise EvaluationError(
@@ -559,6 +579,7 @@ def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
     if task != "planner":
         raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
                               f"model, not an aim-point planner; {hint}")
+    _check_finite(spec, variables, hint)
     model_config = config.model
     try:
         import jax
@@ -572,6 +593,18 @@ def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
                               f"does not fit its model ({first}); {hint}") from None
     return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
                    checkpoint_step=_checkpoint_step(Path(spec.workdir), spec.which))
+
+
+def _check_finite(spec: ControllerSpec, variables, hint: str) -> None:
+    """Refuses a checkpoint holding NaN or inf parameters (a run that diverged)."""
+    from jaxkart import checkpoints
+
+    bad, total = checkpoints.nonfinite_leaves(variables)
+    if bad:
+        raise EvaluationError(
+            f"controller {spec.name!r}: the {spec.which} checkpoint in {spec.workdir} holds "
+            f"non-finite parameters ({len(bad)} of {total} arrays, e.g. {bad[0]}): its training "
+            f"diverged; {hint}")
 
 
 def _check_model_runs(model_config, variables) -> None:
@@ -937,6 +970,17 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
         raise EvaluationError("--max_steps and --perturb_max_steps must be at least 1")
     if video not in (None, "mp4", "gif"):
         raise EvaluationError(f"video format must be mp4 or gif, not {video!r}")
+    if int(laps) < 1:
+        raise EvaluationError(f"--laps must be at least 1, not {laps}")
+    if int(difficulty) not in DIFFICULTIES:
+        raise EvaluationError(f"--difficulty must be one of {', '.join(map(str, DIFFICULTIES))} "
+                              f"(the game's race difficulties), not {difficulty}")
+    if int(workers) < 0:
+        raise EvaluationError(f"--workers must be 0 (one per core) or more, not {workers}")
+    if int(base_seed) < 0:
+        raise EvaluationError(f"--base_seed must be 0 or more, not {base_seed}")
+    if not math.isfinite(float(target_return)):
+        raise EvaluationError(f"--target_return must be a finite number, not {target_return}")
     protocol = Protocol(track=track, laps=int(laps), difficulty=int(difficulty),
                         max_steps=int(max_steps), target_return=float(target_return),
                         perturb=bool(perturb), perturb_max_steps=int(perturb_max_steps),

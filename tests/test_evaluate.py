@@ -110,7 +110,7 @@ def test_parse_controllers():
     assert [s.name for s in specs] == ["coach", "coach_drift", "ai", "dt:full", "mine"]
     assert [s.kind for s in specs] == ["coach", "coach_drift", "ai", "dt", "dt"]
     assert specs[3].which == "best" and specs[4].which == "latest"
-    assert specs[3].workdir == str((Path("runs") / "full").absolute())
+    assert specs[3].workdir == "runs/full"  # relative to the repository: results name no machine
     assert [s.render for s in specs] == [False, False, False, True, True]
     assert ev.parse_controller("dt:runs/full@latest").name == "dt:full@latest"
     with pytest.raises(ev.EvaluationError, match="unknown controller 'coachh'"):
