@@ -50,7 +50,7 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
         assert not seeds & seen_seeds, f"{name} reuses another store's seeds"
         seen_seeds |= seeds
     # Round n's rollouts are driven by round n-1's model, and round n trains from it.
-    for n in (1, 2, 3):
+    for n in (1, 2, 3, 4, 5):
         rollout = collect.expand_schedule(load_config(stages[f"collect_planner_r{n}"]["config"]))
         previous = stages["planner_r0" if n == 1 else f"planner_r{n - 1}"]["workdir"]
         assert rollout[0].learner == f"planner:{previous}"

@@ -4,7 +4,7 @@ side by side: jaxkart.experiment locks each stage, so a shared stage runs once).
 
 from configs.lighthouse import dt, paths, planner
 
-PLANNER_ROUNDS = 3
+PLANNER_ROUNDS = 5
 DT_ROUNDS = 2
 EVAL_RUNS = 20
 EVAL_OUT = f"{paths.CLOSED}/eval"  # one evaluation directory: every row the same seeds
