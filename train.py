@@ -16,8 +16,30 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-config_flags.DEFINE_config_file("config", "configs/default.py", "Training config file.",
-                                lock_config=True)
+_BAD_FLAG = (flags.Error, AttributeError, KeyError, TypeError, ValueError)
+
+
+def _flag_error(error: Exception) -> str:
+    """absl's or ml_collections' error on a bad flag or config override, as one line."""
+    message = str(error)
+    if message[:1] in "'\"" and message[-1:] == message[:1]:  # a repr()'d message
+        message = ast.literal_eval(message)
+    if isinstance(error, AttributeError):
+        message = f"unknown config field {message}"
+    if "Traceback" in message:  # an error inside the config file: keep its last line
+        message = message.split("Traceback")[0] + _last_line(message)
+    return f"train.py: error: {' '.join(message.split())}"
+
+
+def _last_line(text):
+    return [line for line in text.splitlines() if line.strip()][-1].strip()
+
+
+try:  # without --config, the default file and its overrides are read here
+    config_flags.DEFINE_config_file("config", "configs/default.py", "Training config file.",
+                                    lock_config=True)
+except _BAD_FLAG as e:
+    sys.exit(_flag_error(e))
 flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and plots.")
 FLAGS = flags.FLAGS
 
@@ -26,19 +48,8 @@ def parse_flags(argv):
     """absl's parsing, with a bad flag or config override reported as one line."""
     try:
         return FLAGS(argv)
-    except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:
-        message = str(e)
-        if message[:1] in "'\"" and message[-1:] == message[:1]:  # a repr()'d message
-            message = ast.literal_eval(message)
-        if isinstance(e, AttributeError):
-            message = f"unknown config field {message}"
-        if "Traceback" in message:  # an error inside the config file: keep its last line
-            message = message.split("Traceback")[0] + _last_line(message)
-        sys.exit(f"train.py: error: {' '.join(message.split())}")
-
-
-def _last_line(text):
-    return [line for line in text.splitlines() if line.strip()][-1].strip()
+    except _BAD_FLAG as e:
+        sys.exit(_flag_error(e))
 
 
 def main(argv):

@@ -9,13 +9,19 @@ A workdir holds::
       best/<step>/         the one with the lowest validation loss: variables, config
 
 Orbax writes each step under a temporary name and renames it when complete, so a run killed
-at any point leaves only whole checkpoints; the rerun resumes from the latest.
+at any point leaves only whole checkpoints; the rerun resumes from the latest. Once a step is
+complete, `files.json` beside its items records every file's size and CRC-32, so a file damaged
+later is found before Orbax reads it: resuming skips a damaged checkpoint for the newest intact
+one, moving it aside to `<step>.corrupt` (never deleting it) and saying so in one line.
 """
 
 from __future__ import annotations
 
+import gc
 import json
+import logging
 import os
+import zlib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +36,8 @@ from jaxkart import fileio
 CONFIG_FILE = "config.json"
 LATEST_DIR = "checkpoints"
 BEST_DIR = "best"
+FILES_MANIFEST = "files.json"  # in each finished step directory: {path: [size, crc32]}
+CORRUPT_SUFFIX = ".corrupt"  # a damaged step directory is renamed <step>.corrupt[.N]
 FORMAT_VERSION = 1
 VAL_LOSS = "val/loss"
 
@@ -43,6 +51,10 @@ RESUMABLE_CHANGES = ("train.steps", "train.log_every", "train.progress_bar",
 
 class CheckpointError(RuntimeError):
     """A workdir or checkpoint that cannot be used as asked (a clear, one-line reason)."""
+
+
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint whose files cannot be read back as they were written."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -105,6 +117,12 @@ def check_workdir(workdir: str | os.PathLike, config: ml_collections.ConfigDict)
             shown = ", ".join(f"{k}: {old_flat.get(k, '<absent>')!r} -> "
                               f"{new_flat.get(k, '<absent>')!r}" for k in differences[:4])
             more = f" and {len(differences) - 4} more" if len(differences) > 4 else ""
+            if not has_any_checkpoint(workdir):
+                # A run that stopped before its first checkpoint (bad data, a non-finite loss):
+                # nothing trained is lost, so the corrected config starts it over.
+                logging.warning("workdir %s holds no checkpoint yet: starting it over with the "
+                                "new config (%s%s)", workdir, shown, more)
+                return False
             raise CheckpointError(
                 f"workdir {workdir} holds a run with a different config ({shown}{more}); "
                 f"rerun with that config to resume, or use another workdir")
@@ -149,6 +167,113 @@ def has_checkpoint(workdir: str | os.PathLike) -> bool:
     return directory.is_dir() and any(p.name.isdigit() for p in directory.iterdir())
 
 
+def has_any_checkpoint(workdir: str | os.PathLike) -> bool:
+    """Whether `workdir` holds anything trained: a full or best checkpoint, or one moved aside."""
+    def trained(name: str) -> bool:
+        step, _, rest = name.partition(".")
+        return step.isdigit() and (not rest or f".{rest}".startswith(CORRUPT_SUFFIX))
+
+    return any((Path(workdir) / name).is_dir()
+               and any(trained(p.name) for p in (Path(workdir) / name).iterdir())
+               for name in (LATEST_DIR, BEST_DIR))
+
+
+# ----------------------------------------------------------------------------------------------
+# Finding damage without Orbax: sizes and CRC-32 of every file of a finished step.
+
+def _crc32(path: Path) -> int:
+    crc = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            crc = zlib.crc32(chunk, crc)
+    return crc
+
+
+def write_files_manifest(step_dir: str | os.PathLike) -> None:
+    """Records the size and CRC-32 of every file of a finished step directory (atomically)."""
+    step_dir = Path(step_dir)
+    files = {str(p.relative_to(step_dir)): [p.stat().st_size, _crc32(p)]
+             for p in sorted(step_dir.rglob("*"))
+             if p.is_file() and p.name != FILES_MANIFEST and ".tmp" not in p.name}
+    fileio.write_json(step_dir / FILES_MANIFEST, {"format_version": FORMAT_VERSION,
+                                                  "files": files}, sort_keys=True)
+
+
+def _json_damage(path: Path) -> str | None:
+    try:
+        json.loads(path.read_text())
+    except FileNotFoundError:
+        return f"{path.name} is missing"
+    except (OSError, ValueError) as e:
+        return f"{path.name} cannot be read ({_first_line(e)[:80]})"
+    return None
+
+
+def checkpoint_damage(step_dir: str | os.PathLike, items: Iterable[str] = ()) -> str | None:
+    """Why the finished step directory `step_dir` cannot be read back (None: it looks intact).
+
+    With its files.json: every file listed must have its size and CRC-32. Without one (a step
+    written before files.json existed, or a run killed just after Orbax finished it): the JSON
+    metadata of each of `items` must parse. Reads no array through Orbax.
+    """
+    step_dir = Path(step_dir)
+    manifest = step_dir / FILES_MANIFEST
+    if manifest.exists():
+        try:
+            files = json.loads(manifest.read_text())["files"]
+            files = {str(k): (int(v[0]), int(v[1])) for k, v in files.items()}
+        except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+            return f"{FILES_MANIFEST} cannot be read ({_first_line(e)[:80]})"
+        for name, (size, crc) in files.items():
+            path = step_dir / name
+            if not path.is_file():
+                return f"{name} is missing"
+            if path.stat().st_size != size:
+                return f"{name} has {path.stat().st_size} bytes, {size} were written"
+            if _crc32(path) != crc:
+                return f"{name} has changed since it was written (CRC-32)"
+        return None
+    for item in items:
+        item_dir = step_dir / item
+        if not item_dir.is_dir():
+            return f"{item}/ is missing"
+        if (item_dir / "_METADATA").exists() or (item_dir / "manifest.ocdbt").exists():
+            problem = _json_damage(item_dir / "_METADATA")  # an array tree
+        else:
+            problem = _json_damage(item_dir / "metadata")  # a JSON item
+        if problem:
+            return f"{item}/{problem}"
+    return None
+
+
+def _move_aside(step_dir: Path) -> Path:
+    """Renames a damaged step directory to <step>.corrupt (.corrupt.2, ... if taken)."""
+    target, n = step_dir.with_name(step_dir.name + CORRUPT_SUFFIX), 1
+    while target.exists():
+        n += 1
+        target = step_dir.with_name(f"{step_dir.name}{CORRUPT_SUFFIX}.{n}")
+    os.rename(step_dir, target)
+    return target
+
+
+def _quiet_failed_read() -> None:
+    """After Orbax failed to read a checkpoint: collect the reads it left pending now (at
+    interpreter exit they print tracebacks), and keep asyncio's "exception was never retrieved"
+    reports of them off stderr."""
+    asyncio_logger = logging.getLogger("asyncio")
+    if not any(isinstance(f, _NeverRetrievedFilter) for f in asyncio_logger.filters):
+        asyncio_logger.addFilter(_NeverRetrievedFilter())
+    gc.collect()
+
+
+class _NeverRetrievedFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "exception was never retrieved" not in str(record.msg)
+
+
+LATEST_ITEMS = ("state", "data", "progress")  # what restoring a full checkpoint reads
+
+
 class Checkpoints:
     """The last `max_to_keep` full checkpoints of a run, and its best one by validation loss."""
 
@@ -178,6 +303,7 @@ class Checkpoints:
         """Saves the full training state (asynchronously; `wait` before reading it back)."""
         if step in self.latest.all_steps():
             return
+        self._finish(self.latest)  # Orbax waits for the previous save here anyway
         self.latest.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(state),
             data=ocp.args.JsonSave(dict(data_state)),
@@ -188,29 +314,70 @@ class Checkpoints:
         """Saves the model variables as the best so far (the caller checks it improved)."""
         if step in self.best.all_steps():
             return  # a resumed run re-evaluating a step already saved
+        self._finish(self.best)
         self.best.save(step, args=ocp.args.Composite(
             variables=ocp.args.StandardSave(dict(variables)),
             config=ocp.args.JsonSave(config_to_dict(config)),
             progress=ocp.args.JsonSave({"format_version": FORMAT_VERSION, VAL_LOSS: val_loss})),
             metrics={VAL_LOSS: float(val_loss)})
 
-    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict, dict]:
-        """(state, data iterator state, progress) of `step` (default: the latest)."""
-        step = self.latest.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {self.latest.directory}")
+    def restore(self, abstract_state: Any, step: int | None = None,
+                say=logging.warning) -> tuple[Any, dict, dict]:
+        """(state, data iterator state, progress) of `step`, by default of the newest
+        checkpoint that can be read: a damaged one is moved aside to `<step>.corrupt` (never
+        deleted), `say` gets one line about it, and the next older one is tried."""
+        if step is not None:
+            return self._restore_step(abstract_state, step)
+        moved, problems = [], []
+        for candidate in sorted(self.latest.all_steps(), reverse=True):
+            try:
+                restored = self._restore_step(abstract_state, candidate)
+            except DamagedCheckpointError as e:
+                moved.append(_move_aside(Path(self.latest.directory) / str(candidate)).name)
+                self.latest.reload()
+                problems.append(str(e))
+                continue
+            if moved:
+                say(f"{'; '.join(problems)}: moved aside to {', '.join(moved)}; resumed from "
+                    f"{self.latest.directory}/{candidate}, the newest intact checkpoint")
+            return restored
+        if moved:
+            raise CheckpointError(
+                f"{'; '.join(problems)}: moved aside to {', '.join(moved)}, and no intact "
+                f"checkpoint is left in {self.latest.directory}; rerun the same command to start "
+                f"the run over from step 0")
+        raise CheckpointError(f"no checkpoint in {self.latest.directory}")
+
+    def _restore_step(self, abstract_state: Any, step: int) -> tuple[Any, dict, dict]:
+        where = f"checkpoint {self.latest.directory}/{step}"
+        step_dir = Path(self.latest.directory) / str(step)
+        problem = checkpoint_damage(step_dir, LATEST_ITEMS)
+        if problem:
+            raise DamagedCheckpointError(f"{where} is damaged ({problem})")
         try:
             restored = self.latest.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract_state),
                 data=ocp.args.JsonRestore(), progress=ocp.args.JsonRestore()))
-        except (ValueError, KeyError, TypeError) as e:
-            raise CheckpointError(f"checkpoint {self.latest.directory}/{step} does not fit this "
-                                  f"model ({_first_line(e)})") from None
+        except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds
+            _quiet_failed_read()
+            if (step_dir / FILES_MANIFEST).exists():  # its files are as written: a mismatch
+                raise CheckpointError(f"{where} does not fit this model ({_first_line(e)}): "
+                                      f"resume it with the code that wrote it, or use another "
+                                      f"workdir") from None
+            raise DamagedCheckpointError(f"{where} cannot be read ({_first_line(e)})") from None
         return restored.state, restored.data, restored.progress
 
+    def _finish(self, manager: ocp.CheckpointManager) -> None:
+        """Waits for `manager`'s saves, then records the files of its finished steps."""
+        manager.wait_until_finished()
+        for step in manager.all_steps():
+            step_dir = Path(manager.directory) / str(step)
+            if step_dir.is_dir() and not (step_dir / FILES_MANIFEST).exists():
+                write_files_manifest(step_dir)
+
     def wait(self) -> None:
-        self.latest.wait_until_finished()
-        self.best.wait_until_finished()
+        self._finish(self.latest)
+        self._finish(self.best)
 
     def close(self) -> None:
         self.latest.close()
@@ -218,7 +385,7 @@ class Checkpoints:
 
 
 def _first_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
+    text = str(error).split(" See full TensorStore details")[0].strip().splitlines()
     return text[0][:300] if text else type(error).__name__
 
 
@@ -267,6 +434,10 @@ def load_for_inference(workdir: str | os.PathLike,
         step = manager.best_step() if which == "best" else manager.latest_step()
         if step is None:
             raise CheckpointError(f"no {which} checkpoint in {directory} yet")
+        problem = checkpoint_damage(directory / str(step), (item, "config", "progress"))
+        if problem:
+            raise CheckpointError(f"checkpoint {directory}/{step} is damaged ({problem}): "
+                                  f"retrain it, or use the run's other checkpoint")
         try:
             metadata = manager.item_metadata(step)
             tree = metadata[item]
@@ -278,6 +449,7 @@ def load_for_inference(workdir: str | os.PathLike,
         except CheckpointError:
             raise
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds; report one line
+            _quiet_failed_read()
             raise CheckpointError(f"checkpoint {directory}/{step} cannot be read as a jaxkart "
                                   f"checkpoint ({_first_line(e)})") from None
     finally:
@@ -315,6 +487,15 @@ def expected_variables(config: ml_collections.ConfigDict) -> Any:
         return jax.eval_shape(lambda r: planner.init_planner_variables(model_config, r), rng)
     model_config.frozen_encoder = False  # the inference variables carry the encoder either way
     return jax.eval_shape(lambda r: models.init_variables(model_config, r), rng)
+
+
+def nonfinite_leaves(tree: Any) -> tuple[list[str], int]:
+    """(paths of the floating-point arrays of `tree` holding NaN or inf, number of arrays)."""
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    bad = [jax.tree_util.keystr(path) for path, leaf in flat
+           if np.issubdtype(np.asarray(leaf).dtype, np.inexact)
+           and not np.all(np.isfinite(np.asarray(leaf)))]
+    return bad, len(flat)
 
 
 def require_same_structure(expected: Any, loaded: Any, what: str) -> None:

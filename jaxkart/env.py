@@ -189,7 +189,6 @@ class SuperTuxKartEnv(gym.Env):
             raise game.GameSetupError(self._evicted_error)
         if self._race is None:
             raise RuntimeError("step() before reset()")
-        pystk2 = self._pystk2
         kart = self._state.karts[0]
         game_clock.advance(STEP_SIZE)  # the scenery's animations move with the game's steps
         if self.controller == "ai":

@@ -186,6 +186,30 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+class EpisodeError(ValueError):
+    """An episode that cannot be read (a clear, one-line reason naming its file)."""
+
+
+def read_meta(path: str | os.PathLike) -> dict:
+    """The meta.json of the episode directory `path`; raises EpisodeError naming the file."""
+    file = Path(path) / META_FILE
+    try:
+        with open(file) as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as e:
+        raise EpisodeError(f"{file} cannot be read ({_one_line(e)}): check the store with "
+                           f"python collect.py --validate {Path(path).parent}") from None
+    if not isinstance(meta, dict):
+        raise EpisodeError(f"{file} holds a {type(meta).__name__}, not an episode's metadata: "
+                           f"check the store with python collect.py --validate "
+                           f"{Path(path).parent}")
+    return meta
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())[:300] or type(error).__name__
+
+
 @dataclass
 class Episode:
     """One stored episode; its arrays are memory-mapped on first access (nothing read eagerly)."""
@@ -196,10 +220,10 @@ class Episode:
 
     @classmethod
     def open(cls, path: str | os.PathLike) -> Episode:
+        """The episode at `path`; raises EpisodeError (one line, naming the file) on a meta.json
+        that cannot be read."""
         path = Path(path)
-        with open(path / META_FILE) as f:
-            meta = json.load(f)
-        return cls(path=path, meta=meta)
+        return cls(path=path, meta=read_meta(path))
 
     def __len__(self) -> int:
         return int(self.meta["steps"])
@@ -234,6 +258,9 @@ class EpisodeStore:
 
     def __init__(self, store_dir: str | os.PathLike):
         self.root = Path(store_dir)
+        if self.root.exists() and not self.root.is_dir():
+            raise FileNotFoundError(f"episode store {self.root} is a file, not a store "
+                                    f"directory; give the directory collect.py wrote")
         if not self.root.is_dir():
             raise FileNotFoundError(
                 f"episode store {self.root} does not exist; create it with collect.py")
@@ -276,7 +303,8 @@ def check_episode(path: str | os.PathLike) -> list[str]:
     """Every problem found in one episode directory (empty list: the episode is valid).
 
     Checks meta.json, that every array loads without pickle, dtypes, shapes and lengths, finite
-    values, and returns-to-go recomputed from the rewards.
+    values, and returns-to-go recomputed from the rewards. Reads the arrays but the images
+    (whose header alone is checked), so it is cheap enough to run before every training.
     """
     path = Path(path)
     problems = []
@@ -284,40 +312,64 @@ def check_episode(path: str | os.PathLike) -> list[str]:
         with open(path / META_FILE) as f:
             meta = json.load(f)
     except (OSError, ValueError) as e:
-        return [f"meta.json unreadable: {e}"]
+        return [f"meta.json unreadable: {_one_line(e)}"]
+    if not isinstance(meta, dict):
+        return [f"meta.json holds a {type(meta).__name__}, not an episode's metadata"]
     steps = meta.get("steps")
-    if not isinstance(steps, int) or steps <= 0:
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
         return [f"meta.json has no valid step count: {steps!r}"]
+    arrays = meta.get("arrays", REQUIRED_ARRAYS)
+    if not isinstance(arrays, list | tuple) or not all(isinstance(k, str) for k in arrays):
+        return [f"meta.json has no valid list of arrays: {arrays!r}"]
+    image_shape = meta.get("image_shape")
+    if "images" in arrays and image_shape is not None and not (
+            isinstance(image_shape, list) and len(image_shape) == 3
+            and all(isinstance(x, int) and x > 0 for x in image_shape)):
+        return [f"meta.json has no valid image_shape: {image_shape!r}"]
     loaded = {}
-    for key in meta.get("arrays", REQUIRED_ARRAYS):
+    for key in arrays:
         dtype, trailing = ARRAY_SPECS.get(key, (None, None))
         if dtype is None:
             problems.append(f"unknown array {key!r} in meta")
             continue
         try:
             arr = open_memmap(path / f"{key}.npy")
-        except (OSError, ValueError) as e:
-            problems.append(f"{key}.npy unreadable: {e}")
+        except (OSError, ValueError, EOFError) as e:
+            problems.append(f"{key}.npy unreadable: {_one_line(e)}")
             continue
         if key == "images":
-            trailing = tuple(meta.get("image_shape", arr.shape[1:]))
+            trailing = tuple(image_shape if image_shape is not None else arr.shape[1:])
+            if len(trailing) != 3 or trailing[-1] != 3:
+                problems.append(f"images.npy has shape {arr.shape}, expected [T, H, W, 3]")
+                continue
         if arr.dtype != dtype:
             problems.append(f"{key}.npy has dtype {arr.dtype}, expected {dtype}")
         if arr.shape != (steps, *trailing):
             problems.append(f"{key}.npy has shape {arr.shape}, expected {(steps, *trailing)}")
             continue
-        if key != "images" and not np.all(np.isfinite(arr)):
-            problems.append(f"{key}.npy has non-finite values")
+        if key != "images":
+            try:
+                finite = np.isfinite(arr)
+            except (OSError, ValueError, TypeError) as e:  # e.g. truncated since it was opened
+                problems.append(f"{key}.npy unreadable: {_one_line(e)}")
+                continue
+            if not np.all(finite):
+                bad = np.flatnonzero(~finite.reshape(len(arr), -1).all(axis=1))
+                problems.append(f"{key}.npy has non-finite values (NaN or inf) at "
+                                f"{len(bad)} step(s), the first {int(bad[0])}")
         loaded[key] = arr
     for key in REQUIRED_ARRAYS:
-        if key not in meta.get("arrays", REQUIRED_ARRAYS):
+        if key not in arrays:
             problems.append(f"missing array {key!r}")
     if "rewards" in loaded and "returns_to_go" in loaded:
-        expected = returns_to_go(loaded["rewards"])
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite rewards: said above
+            expected = returns_to_go(loaded["rewards"])
         if not np.allclose(loaded["returns_to_go"], expected, rtol=1e-5, atol=1e-2):
             problems.append("returns_to_go do not match the suffix sums of rewards")
-        if "return" in meta and not np.isclose(float(expected[0]), meta["return"], atol=1e-2):
-            problems.append(f"meta return {meta['return']} != sum of rewards {expected[0]:.3f}")
+        ret = meta.get("return", float(expected[0]))
+        if (isinstance(ret, bool) or not isinstance(ret, int | float)
+                or not np.isclose(float(expected[0]), ret, atol=1e-2)):
+            problems.append(f"meta return {ret!r} != sum of rewards {expected[0]:.3f}")
     return problems
 
 
@@ -329,6 +381,8 @@ def validate_store(store_dir: str | os.PathLike) -> dict:
     """
     store_dir = Path(store_dir)
     report = {"valid": [], "corrupt": {}, "partial": [], "steps": 0}
+    if store_dir.exists() and not store_dir.is_dir():
+        raise FileNotFoundError(f"episode store {store_dir} is a file, not a store directory")
     if not store_dir.is_dir():
         raise FileNotFoundError(f"episode store {store_dir} does not exist")
     for p in sorted(store_dir.iterdir()):

@@ -79,30 +79,48 @@ def parse_stores(stores: str | os.PathLike | Sequence[str | os.PathLike]) -> lis
 
 
 def list_episodes(stores: str | os.PathLike | Sequence[str], episode_filter: str = "all",
-                  need_images: bool = True) -> list[EpisodeRef]:
+                  need_images: bool = True, image_shape: Sequence[int] | None = None,
+                  check: bool = True) -> list[EpisodeRef]:
     """The finished episodes of one or more stores, in store order then name order.
 
     episode_filter: "all", "drift" or "nodrift" (by the episode's meta `drift` flag).
+    check: first check every episode of the stores (`check_stores`), so that bad data is
+    refused in one line before anything is written or trained. image_shape: the [H, W, 3] the
+    model takes; the stored frames must have it.
     """
     stores = parse_stores(stores)
     if not stores:
         raise DataError("no episode store given: set --config.data.store=PATH[,PATH...]")
     if episode_filter not in ("all", "drift", "nodrift"):
         raise DataError(f"data.episode_filter must be all, drift or nodrift, not {episode_filter!r}")
+    if check:
+        check_stores(stores)
     episodes = []
     for store_dir in stores:
         try:
             store = episode_store.EpisodeStore(store_dir)
         except FileNotFoundError as e:
             raise DataError(str(e)) from None
-        for episode in store:
+        for name in store.names:
+            try:
+                episode = episode_store.Episode.open(store.root / name)
+            except episode_store.EpisodeError as e:
+                raise DataError(str(e)) from None
             drift = episode.meta.get("drift")
             if episode_filter == "drift" and drift is False:
                 continue
             if episode_filter == "nodrift" and drift is not False:
                 continue
             if need_images and not episode.has_images:
-                raise DataError(f"episode {episode.path} has no images; training needs them")
+                raise DataError(f"episode {episode.path} has no images; training needs them: "
+                                f"collect rendered episodes (--config.render=True)")
+            if need_images and image_shape is not None:
+                stored = tuple(episode.meta.get("image_shape") or episode.images.shape[1:])
+                if stored != tuple(image_shape):
+                    raise DataError(
+                        f"episode {episode.path} has {'x'.join(map(str, stored))} images but "
+                        f"model.image_shape is {tuple(image_shape)}: set "
+                        f"--config.model.image_shape=\"{stored}\" to train on this store")
             ret = episode.meta.get("return")
             episodes.append(EpisodeRef(str(store_dir), episode.name, len(episode),
                                        None if drift is None else bool(drift),
@@ -110,6 +128,31 @@ def list_episodes(stores: str | os.PathLike | Sequence[str], episode_filter: str
     if not episodes:
         raise DataError(f"no finished episodes ({episode_filter}) in {','.join(stores)}")
     return episodes
+
+
+def check_stores(stores: Sequence[str | os.PathLike]) -> None:
+    """Raises DataError naming the corrupt episodes of `stores` (episode_store.check_episode:
+    meta.json, every array's header without pickle, dtypes, shapes, lengths, NaN or inf in the
+    float arrays, returns-to-go), with what to do. Reads all but the images; nothing written."""
+    for store_dir in stores:
+        try:
+            names = episode_store.EpisodeStore(store_dir).names
+        except FileNotFoundError as e:
+            raise DataError(str(e)) from None
+        corrupt = {}
+        for name in names:
+            problems = episode_store.check_episode(Path(store_dir) / name)
+            if problems:
+                corrupt[name] = problems
+        if corrupt:
+            first, problems = next(iter(corrupt.items()))
+            others = [n for n in corrupt if n != first]
+            more = (f"; {len(others)} more corrupt: {', '.join(others[:5])}"
+                    + (" ..." if len(others) > 5 else "")) if others else ""
+            raise DataError(
+                f"episode {Path(store_dir) / first} is corrupt ({'; '.join(problems)}){more}: "
+                f"list them with python collect.py --validate {store_dir}, then move them out "
+                f"of the store (collect.py recollects a missing episode)")
 
 
 def split_episodes(episodes: Sequence[EpisodeRef], val_fraction: float,
@@ -315,7 +358,11 @@ class FrameSource(_LazyEpisodes):
 def require_array(episodes: Sequence[EpisodeRef], key: str, why: str) -> None:
     """Raises DataError naming the first episode whose store holds no array `key`."""
     for ref in episodes:
-        if key not in episode_store.Episode.open(ref.path).meta.get("arrays", []):
+        try:
+            meta = episode_store.Episode.open(ref.path).meta
+        except episode_store.EpisodeError as e:
+            raise DataError(str(e)) from None
+        if key not in meta.get("arrays", []):
             raise DataError(f"episode {ref.path} has no {key}; {why}")
 
 
@@ -400,7 +447,8 @@ def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
     With data.top_fraction < 1 only the best training episodes by return are kept (top-% behaviour
     cloning); the validation split is the same as without it.
     """
-    episodes = list_episodes(config.data.store, config.data.episode_filter)
+    episodes = list_episodes(config.data.store, config.data.episode_filter,
+                             image_shape=config.model.image_shape)
     train, val = split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
     return top_by_return(train, config.data.get("top_fraction", 1.0)), val
 

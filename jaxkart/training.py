@@ -48,8 +48,13 @@ class ConfigError(ValueError):
     """A config that cannot be trained as given (a clear, one-line reason)."""
 
 
+class NonFiniteError(RuntimeError):
+    """The loss (or the model) stopped being finite; training stopped before saving it."""
+
+
 # Errors that mean "bad input", reported by train.py as one line with a nonzero exit.
-USER_ERRORS = (ConfigError, input_pipeline.DataError, checkpoints.CheckpointError)
+USER_ERRORS = (ConfigError, input_pipeline.DataError, checkpoints.CheckpointError,
+               NonFiniteError)
 
 
 class TrainState(NamedTuple):
@@ -247,6 +252,14 @@ def eval_step(state: TrainState, batch: Mapping[str, jax.Array],
                                _model_inputs(task, batch), train=False)
     sums, count = _loss_sums(task, outputs, batch)
     return {**sums, "count": count}
+
+
+@jax.jit
+def all_finite(tree: Any) -> jax.Array:
+    """True where every floating-point leaf of `tree` is finite (one reduction on the device)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
 def summarize_eval(task: Task, totals: Mapping[str, float]) -> dict[str, float]:
@@ -473,6 +486,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     """Raises ConfigError on a config that cannot run (before anything is written)."""
     if config.task not in TASKS:
         raise ConfigError(f"task must be one of {TASKS}, not {config.task!r}")
+    shape = config.model.image_shape
+    if (not isinstance(shape, tuple | list) or len(shape) != 3 or shape[-1] != 3
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in shape)):
+        raise ConfigError(f"model.image_shape must be (height, width, 3) as the store's frames, "
+                          f"e.g. \"(96, 128, 3)\", not {shape!r}")
     predict = tuple(config.model.predict)
     unknown = [p for p in predict if p not in ACTION_NAMES]
     if unknown or not predict:
@@ -513,6 +531,54 @@ def _fetch_mean(history: list[dict]) -> dict[str, float]:
     return {k: float(np.mean([h[k] for h in stacked])) for k in stacked[0]}
 
 
+class _FiniteGuard:
+    """Checks the loss and gradient norm of every step (in batches, at the loop's sync points)
+    and the model before it is saved: a non-finite value stops the run, naming the step, before
+    any checkpoint of it is written."""
+
+    def __init__(self, workdir: Path, saved_step: int | None):
+        self.workdir, self.saved_step, self.unchecked = workdir, saved_step, []
+        self.kept = checkpoints.has_any_checkpoint(workdir)  # then a new config is refused
+
+    def add(self, step: int, metrics: Mapping[str, jax.Array]) -> None:
+        self.unchecked.append((step, metrics["loss"], metrics["grad_norm"]))
+
+    def check_steps(self) -> None:
+        values = jax.device_get([(loss, norm) for _, loss, norm in self.unchecked])
+        for (step, _, _), (loss, norm) in zip(self.unchecked, values, strict=True):
+            if not (math.isfinite(float(loss)) and math.isfinite(float(norm))):
+                self.fail(f"the training loss is {float(loss)} (gradient norm {float(norm)}) "
+                          f"at step {step}")
+        self.unchecked = []
+
+    def check_model(self, step: int, variables: Any) -> None:
+        if not bool(all_finite(variables)):
+            self.fail(f"the model's parameters are not finite after step {step}")
+
+    def check_val(self, step: int, loss: float) -> None:
+        if not math.isfinite(loss):
+            self.fail(f"the validation loss is {loss} at step {step}")
+
+    def saved(self, step: int | None = None) -> None:
+        """A checkpoint was saved (a full one of `step`, or with None the best one)."""
+        self.kept = True
+        if step is not None:
+            self.saved_step = step
+
+    def fail(self, what: str) -> None:
+        # The data passed input_pipeline.check_stores (no NaN or inf in any episode): the
+        # optimisation diverged.
+        last = ("no full checkpoint was saved" if self.saved_step is None
+                else f"the last full checkpoint is step {self.saved_step}")
+        fix = "a lower --config.optim.learning_rate (or --config.optim.grad_clip_norm)"
+        if self.kept:
+            where = f"train with {fix} into a new --workdir"
+        else:  # nothing saved: the workdir takes the corrected config
+            where = f"rerun with {fix} (the same --workdir {self.workdir} takes it)"
+        raise NonFiniteError(f"{what}: stopped before saving it ({last}); the data passed its "
+                             f"checks, so the run diverged: {where}")
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
     """Trains config.task into `workdir`, resuming from its latest checkpoint if it has one.
 
@@ -525,7 +591,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     validate_config(config)
     resume = checkpoints.check_workdir(workdir, config)
 
-    # --- devices, model, data: all checked before the workdir is written -------------------
+    # --- data, devices, model: all checked before the workdir is written -------------------
+    # The data first (cheap): every episode's files, shapes and values (no NaN or inf), the
+    # frames' shape against model.image_shape.
+    splits = input_pipeline.create_splits(config)
     mesh = make_mesh(config.num_devices)
     put = batch_putter(mesh)
     task = make_task(config, mesh)
@@ -536,13 +605,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             create_train_state, config, task, load_init=False))
     else:
         state, encoder = create_train_state(config, task)
-    splits = input_pipeline.create_splits(config)
     checkpoints.init_workdir(workdir, config)
 
     # --- resume ----------------------------------------------------------------------------
     ckpt = checkpoints.Checkpoints(workdir, config.train.keep_checkpoints)
     best_val_loss, val_metrics, data_state = ckpt.best_val_loss(), {}, None
-    if restoring:
+    if restoring:  # the newest intact checkpoint (a damaged one is moved aside, with a line)
         restored, data_state, progress = ckpt.restore(checkpoints.abstract_like(
             _checkpoint_tree(state, encoder), replicated))
         state, encoder = TrainState(**restored["state"]), restored["encoder"]
@@ -584,12 +652,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # compiles, so timing starts at its end.
     history, timed_steps, timesteps, interval_start = [], 0, 0.0, None
     step = start_step
+    guard = _FiniteGuard(workdir, start_step if restoring else None)
     try:
         while step < total:
             batch = next(train_iter)
             state, step_metrics = train_step(state, put(batch), task)
             step += 1
             history.append(step_metrics)
+            guard.add(step, step_metrics)
             if interval_start is None:
                 jax.block_until_ready(step_metrics)
                 interval_start = time.perf_counter()
@@ -600,6 +670,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 bar.update(1)
 
             if step % config.train.log_every == 0 or step == total:
+                guard.check_steps()
                 means = _fetch_mean(history)
                 elapsed = max(time.perf_counter() - interval_start, 1e-9)
                 record = {f"train/{k}": v for k, v in means.items() if k != "learning_rate"}
@@ -615,15 +686,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 interval_start = time.perf_counter()
 
             if step % config.train.eval_every == 0 or step == total:
+                guard.check_steps()
                 val = evaluate(state, task, input_pipeline.eval_batches(
                     splits.val, batch_size=config.data.batch_size,
                     max_batches=config.train.max_eval_batches), put)
                 val_metrics = {f"val/{k}": v for k, v in val.items()}
                 writer.write(step, val_metrics)
+                guard.check_val(step, val["loss"])
                 if val["loss"] < best_val_loss:
                     best_val_loss = val["loss"]
+                    guard.check_model(step, inference_variables(state, encoder))
                     ckpt.save_best(step, inference_variables(state, encoder), config,
                                    val["loss"])
+                    guard.saved()
                 metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
                 if bar is not None:
                     bar.write(f"step {step}: val/loss {val['loss']:.5f} (best {best_val_loss:.5f})")
@@ -632,8 +707,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
 
             if step % config.train.checkpoint_every == 0 or step == total:
+                guard.check_steps()
+                guard.check_model(step, inference_variables(state, encoder))
                 ckpt.save(step, _checkpoint_tree(state, encoder), train_iter.get_state(),
                           config, {"best_val_loss": best_val_loss})
+                guard.saved(step)
     finally:
         ckpt.wait()
         ckpt.close()

@@ -258,6 +258,7 @@ def test_embedding_directory_read_from_many_threads(episodes, tmp_path):
 def test_create_splits_from_config(store):
     config = default.get_config()
     config.data.store = str(store)
+    config.model.image_shape = SMALL_IMAGES  # the store's frames
     config.data.window = "episode"
     config.model.context_length = 16
     splits = input_pipeline.create_splits(config)
@@ -284,6 +285,7 @@ def test_create_splits_from_config(store):
 def test_top_fraction_keeps_the_best_training_episodes_by_return(store):
     config = default.get_config()
     config.data.store = str(store)
+    config.model.image_shape = SMALL_IMAGES  # the store's frames
     config.data.val_fraction = 0.2
     all_train, all_val = input_pipeline.episode_splits(config)
     by_return = sorted(all_train, key=lambda e: -e.episode_return)
@@ -304,6 +306,7 @@ def test_top_fraction_keeps_the_best_training_episodes_by_return(store):
 def test_upweight_repeats_the_best_episodes_windows_and_keeps_the_rest(store):
     config = default.get_config()
     config.data.store = str(store)
+    config.model.image_shape = SMALL_IMAGES  # the store's frames
     config.data.val_fraction = 0.2
     config.model.context_length = 4
     plain = input_pipeline.create_splits(config)

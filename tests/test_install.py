@@ -4,6 +4,7 @@ bench finds the presets it needs (they ship with the package)."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,10 +13,17 @@ ROOT = Path(__file__).parent.parent
 
 
 def test_installed_package_imports_outside_the_checkout(tmp_path):
+    # Built from a copy of what the package ships (a build writes build/ beside its sources).
+    source = tmp_path / "src"
+    for name in ("jaxkart", "configs"):
+        shutil.copytree(ROOT / name, source / name,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     target = tmp_path / "site"
     install = subprocess.run(
         [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-         "--target", str(target), str(ROOT)], capture_output=True, text=True, timeout=600)
+         "--target", str(target), str(source)], capture_output=True, text=True, timeout=600)
     assert install.returncode == 0, install.stderr[-2000:]
     code = (
         "import importlib, pkgutil, jaxkart\n"

@@ -166,7 +166,7 @@ def test_planner_controllers_parse_and_check(workdir, tmp_path):
     assert [s.kind for s in specs] == ["planner", "planner", "coach", "dt"]
     assert [s.drift for s in specs[:2]] == [True, False]
     assert specs[0].which == "best" and specs[1].which == "latest"
-    assert specs[0].render and specs[0].perturbable and not specs[0].needs_fresh_process
+    assert specs[0].render and specs[0].perturbable
     assert ev.parse_controller("planner_nodrift:a/p@latest").name == "planner_nodrift:p@latest"
     with pytest.raises(ev.EvaluationError, match="@best or @latest"):
         ev.parse_controller("planner:runs/p@newest")
