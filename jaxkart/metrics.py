@@ -16,6 +16,7 @@ from jaxkart import fileio
 
 METRICS_FILE = "metrics.jsonl"
 PLOT_FILE = "learning_curves.png"
+TENSORBOARD_DIR = "tensorboard"  # <workdir>/tensorboard/: `tensorboard --logdir <workdir>`
 
 
 class MetricsWriter:
@@ -96,3 +97,31 @@ def plot_learning_curves(metrics_path: str | os.PathLike, png_path: str | os.Pat
     fileio.save_figure(fig, png_path, dpi=100)
     plt.close(fig)
     return png_path
+
+
+def write_tensorboard(metrics_path: str | os.PathLike, log_dir: str | os.PathLike) -> Path:
+    """Rewrites `log_dir`'s TensorBoard event file from metrics.jsonl (tensorboardX).
+
+    The events are a function of metrics.jsonl, so a resumed run (whose metrics are truncated
+    to its checkpoint) never shows a step twice: the old file is replaced, not appended to.
+    """
+    from tensorboardX import SummaryWriter
+
+    log_dir = Path(log_dir)
+    staging = log_dir.with_name(f".{log_dir.name}.tmp-{os.getpid()}")
+    if staging.exists():
+        for old in staging.iterdir():
+            old.unlink()
+    writer = SummaryWriter(logdir=str(staging), flush_secs=3600)
+    for record in read_metrics(metrics_path):
+        step = int(record["step"])
+        for key, value in record.items():
+            if key != "step" and isinstance(value, int | float) and math.isfinite(value):
+                writer.add_scalar(key, float(value), step)
+    writer.close()
+    if log_dir.exists():
+        for old in log_dir.iterdir():
+            old.unlink()
+        log_dir.rmdir()
+    staging.rename(log_dir)
+    return log_dir

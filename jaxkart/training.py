@@ -700,11 +700,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                                    val["loss"])
                     guard.saved()
                 metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+                metrics_lib.write_tensorboard(writer.path, workdir / metrics_lib.TENSORBOARD_DIR)
                 if bar is not None:
                     bar.write(f"step {step}: val/loss {val['loss']:.5f} (best {best_val_loss:.5f})")
                 interval_start = time.perf_counter()  # keep validation out of throughput
             elif config.train.plot_every and step % config.train.plot_every == 0:
                 metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+                metrics_lib.write_tensorboard(writer.path, workdir / metrics_lib.TENSORBOARD_DIR)
 
             if step % config.train.checkpoint_every == 0 or step == total:
                 guard.check_steps()
