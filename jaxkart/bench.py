@@ -564,6 +564,8 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
     result["derived"] = derive(result)
     result["machine"]["load_average_1m_end"] = os.getloadavg()[0]
+    if out.exists():  # an earlier result is kept beside the new one, not overwritten
+        os.replace(out, out.with_name(out.name + ".previous"))
     fileio.write_json(out, result)
     print(format_table(result))
     print(f"wrote {out}")
