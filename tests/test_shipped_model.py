@@ -1,0 +1,51 @@
+"""The shipped lighthouse DT (results/lighthouse/model): small, finite, loads, and drives."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxkart import checkpoints, export
+
+ROOT = Path(__file__).parent.parent
+MODEL = ROOT / "results" / "lighthouse" / "model"
+
+
+def test_shipped_model_is_parameters_only_and_loads():
+    info = json.loads((MODEL / "model.json").read_text())
+    assert info["task"] == "dt" and export.directory_bytes(MODEL) <= export.MAX_BYTES
+    assert not (MODEL / "checkpoints").exists()
+    config, variables = checkpoints.load_for_inference(MODEL, "best")
+    assert config.task == "dt"
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables))
+
+
+DRIVE = """
+import json, sys
+from jaxkart import actors, checkpoints, policy, rollout
+from jaxkart.env import SuperTuxKartEnv
+config, variables = checkpoints.load_for_inference(sys.argv[1], "best")
+pol = policy.make_policy_fn(config, variables, target_return=285.0, max_steps=850)
+env = SuperTuxKartEnv(render=True, max_steps=int(sys.argv[2]))
+record = rollout.run_episode(env, actors.PolicyActor(pol), seed=1234, target_return=285.0).record
+print("RESULT " + json.dumps(record))
+"""
+
+
+@pytest.mark.game
+def test_shipped_model_drives_a_few_hundred_steps():
+    proc = subprocess.run([sys.executable, "-c", DRIVE, str(MODEL), "160"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stderr[-3000:]
+    record = json.loads(lines[-1][len("RESULT "):])
+    # About 110 steps after the ~50-step countdown: on the coach's line at ~15 m/s it covers
+    # well over 100 m without a rescue.
+    assert record["steps"] == 160 and record["rescues"] == 0
+    assert record["distance"] > 100, record
