@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxkart import fileio
+
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 EPISODE_PREFIX = "episode_"
@@ -119,7 +121,7 @@ def rewrite_rewards(episode_dir: str | os.PathLike, rewards: np.ndarray,
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, episode_dir / META_FILE)
-    _fsync_dir(episode_dir)
+    fileio.fsync_path(episode_dir)
 
 
 def write_episode(store_dir: str | os.PathLike, name: str, arrays: Mapping[str, np.ndarray],
@@ -164,7 +166,7 @@ def write_episode(store_dir: str | os.PathLike, name: str, arrays: Mapping[str, 
             f.flush()
             os.fsync(f.fileno())
         os.rename(tmp, final)  # atomic: readers see the whole episode or nothing
-        _fsync_dir(store_dir)
+        fileio.fsync_path(store_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -176,14 +178,6 @@ def _save_npy_durably(path: Path, value: np.ndarray) -> None:
         np.save(f, value, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class EpisodeError(ValueError):

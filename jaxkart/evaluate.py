@@ -344,6 +344,8 @@ _WORKER: dict = {}
 
 
 def _worker_init(protocol: Protocol, render: bool, image_shape) -> None:
+    # A DT's worker runs JAX; Xvfb's start (fork + exec) then warns for nothing.
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     _WORKER.update(protocol=protocol, render=render, image_shape=tuple(image_shape), envs={},
                    actors={})
 

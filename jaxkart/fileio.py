@@ -32,7 +32,7 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield tmp
         if tmp.exists():
-            _fsync_file(tmp)
+            fsync_path(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -78,7 +78,8 @@ def remove_temporaries(directory: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def _fsync_file(path: Path) -> None:
+def fsync_path(path) -> None:
+    """Flushes a file's or a directory's entry to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)

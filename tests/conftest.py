@@ -58,6 +58,45 @@ def random_batch(cfg, b, t, seed=0):
     return batch
 
 
+TINY_IMAGES = (24, 32, 3)  # the frames of the tiny training tests
+
+
+def tiny_dt_config(store, **train):
+    """The shared tiny DT training config on TINY_IMAGES frames: whole episodes padded to 16
+    steps, batch 2 (the tests that use it share their compiled steps)."""
+    from configs import default
+
+    config = default.get_config()
+    config.data.store = str(store)
+    config.data.window = "episode"
+    config.data.batch_size = 2
+    config.model.image_shape = TINY_IMAGES
+    config.model.encoder_channels = (4, 8)
+    config.model.context_length = 16
+    config.optim.learning_rate = 3e-3
+    config.optim.warmup_steps = 5
+    config.train.progress_bar = False
+    config.train.update(train)
+    return config
+
+
+def write_collect_config(path, store, schedule, *, max_steps, render=True, workers=2,
+                         base_seed=0):
+    """A collection config file for a test (ml_collections config flags can't set lists)."""
+    path.write_text(
+        "from configs import collect_small\n"
+        "def get_config():\n"
+        "    c = collect_small.get_config()\n"
+        f"    c.store = {str(store)!r}\n"
+        f"    c.max_steps = {max_steps}\n"
+        f"    c.render = {render}\n"
+        f"    c.workers = {workers}\n"
+        f"    c.base_seed = {base_seed}\n"
+        f"    c.schedule = {schedule}\n"
+        "    return c\n")
+    return path
+
+
 def write_synthetic_store(store_dir, num_episodes=6, min_steps=20, max_steps=40,
                           image_shape=(96, 128, 3), seed=0):
     """Writes `num_episodes` small random episodes in the real store format; returns the path.

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import write_collect_config
 
 from jaxkart import actors, collect, episode_store, rollout
 
@@ -136,17 +137,9 @@ def test_schedule_learner_groups_and_their_record():
 
 
 def _collect(tmp_path, store, schedule, max_steps=80, workers=1, base_seed=0):
-    path = tmp_path / f"collect_{abs(hash((str(store), schedule)))}.py"
-    path.write_text(
-        "from configs import collect_small\n"
-        "def get_config():\n"
-        "    c = collect_small.get_config()\n"
-        f"    c.store = {str(store)!r}\n"
-        f"    c.max_steps = {max_steps}\n"
-        f"    c.workers = {workers}\n"
-        f"    c.base_seed = {base_seed}\n"
-        f"    c.schedule = {schedule}\n"
-        "    return c\n")
+    path = write_collect_config(tmp_path / f"collect_{abs(hash((str(store), schedule)))}.py",
+                                store, schedule, max_steps=max_steps, workers=workers,
+                                base_seed=base_seed)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "collect.py", "--config", str(path)], cwd=ROOT,
                           capture_output=True, text=True, timeout=600, env=env)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import write_collect_config
 
 from jaxkart import collect as collect_lib
 from jaxkart import episode_store
@@ -31,17 +32,7 @@ def collect_command(store, *extra):
 def write_schedule_config(tmp_path, store, max_steps, render=True, schedule=SCHEDULE_4):
     """A collection config file for the test (ml_collections config flags can't set lists)."""
     path = tmp_path / f"collect_test_{abs(hash((str(store), max_steps, schedule)))}.py"
-    path.write_text(
-        "from configs import collect_small\n"
-        "def get_config():\n"
-        "    c = collect_small.get_config()\n"
-        f"    c.store = {str(store)!r}\n"
-        f"    c.max_steps = {max_steps}\n"
-        f"    c.render = {render}\n"
-        "    c.workers = 2\n"
-        f"    c.schedule = {schedule}\n"
-        "    return c\n")
-    return path
+    return write_collect_config(path, store, schedule, max_steps=max_steps, render=render)
 
 
 def run_collect(config_path, timeout=600, **kwargs):

@@ -27,13 +27,13 @@ def test_installed_package_imports_outside_the_checkout(tmp_path):
     assert install.returncode == 0, install.stderr[-2000:]
     code = (
         "import importlib, pkgutil, jaxkart\n"
-        "assert jaxkart.__file__.startswith(%r), jaxkart.__file__\n"
+        f"assert jaxkart.__file__.startswith({str(target)!r}), jaxkart.__file__\n"
         "names = [m.name for m in pkgutil.iter_modules(jaxkart.__path__)]\n"
         "for name in names: importlib.import_module('jaxkart.' + name)\n"
         "from jaxkart import bench\n"
         "config = bench.model_config('tiny', 8, frozen=True)\n"
         "assert config.model.frozen_encoder\n"
-        "print('IMPORTED', len(names))\n") % str(target)
+        "print('IMPORTED', len(names))\n")
     run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, timeout=300,
                          env=dict(os.environ, PYTHONPATH=str(target)))

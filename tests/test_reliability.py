@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import write_synthetic_store
+from conftest import TINY_IMAGES, tiny_dt_config, write_synthetic_store
 
 from configs import default
 from jaxkart import checkpoints, episode_store, input_pipeline, models, training
@@ -34,7 +34,7 @@ from jaxkart import evaluate as ev
 from jaxkart import metrics as metrics_lib
 
 ROOT = Path(__file__).resolve().parents[1]
-IMAGES = (24, 32, 3)
+IMAGES = TINY_IMAGES
 RNG = np.random.default_rng(15)  # the random kill delays (seeded: a failure can be rerun)
 
 # --- the ledger: every fault injected here and what became of it --------------------------------
@@ -116,21 +116,7 @@ def tree_files(directory: Path) -> dict:
             for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-def tiny_config(store, **train):
-    """A tiny DT on 24x32 frames, whole episodes padded to 16 steps, batch 2 (as test_training,
-    so the two share their compiled steps)."""
-    config = default.get_config()
-    config.data.store = str(store)
-    config.data.window = "episode"
-    config.data.batch_size = 2
-    config.model.image_shape = IMAGES
-    config.model.encoder_channels = (4, 8)
-    config.model.context_length = 16
-    config.optim.learning_rate = 3e-3
-    config.optim.warmup_steps = 5
-    config.train.progress_bar = False
-    config.train.update(train)
-    return config
+tiny_config = tiny_dt_config
 
 
 TRAIN_ARGS = ["--config", "configs/default.py", "--config.data.window=episode",

@@ -15,33 +15,19 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
-from conftest import write_synthetic_store
+from conftest import TINY_IMAGES, tiny_dt_config, write_synthetic_store
 
 from configs import default
 from jaxkart import checkpoints, input_pipeline, models, training
 from jaxkart import metrics as metrics_lib
 
 ROOT = Path(__file__).resolve().parents[1]
-IMAGES = (24, 32, 3)
+IMAGES = TINY_IMAGES
 
 
-def tiny_config(store, **train) -> ml_collections.ConfigDict:
-    """The shared tiny DT config: whole episodes padded to 16 steps, batch 2."""
-    config = default.get_config()
-    config.data.store = str(store)
-    config.data.window = "episode"
-    config.data.batch_size = 2
-    config.model.image_shape = IMAGES
-    config.model.encoder_channels = (4, 8)
-    config.model.context_length = 16
-    config.optim.learning_rate = 3e-3
-    config.optim.warmup_steps = 5
-    config.train.progress_bar = False
-    config.train.update(train)
-    return config
+tiny_config = tiny_dt_config
 
 
 @pytest.fixture(scope="module")
