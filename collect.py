@@ -5,50 +5,24 @@
     python collect.py --repair_rewards data/lighthouse_paper   # stores collected before the cap
 """
 
-import ast
 import sys
 
 from absl import app, flags
 from ml_collections import config_flags
 
+from jaxkart import cli
 from jaxkart import collect as collect_lib
 from jaxkart.game import GameSetupError
 
-
-def _flag_error(error: Exception) -> str:
-    """absl's or ml_collections' error on a bad flag or config override, as one line."""
-    message = str(error)
-    if message[:1] in "'\"" and message[-1:] == message[:1]:  # a repr()'d message
-        message = ast.literal_eval(message)
-    if isinstance(error, AttributeError):
-        message = f"unknown config field {message}"
-    if "Traceback" in message:  # an error inside the config file: keep its last line
-        message = message.split("Traceback")[0] + _last_line(message)
-    return f"error: {' '.join(message.split())}"
-
-
-def _last_line(text):
-    return [line for line in text.splitlines() if line.strip()][-1].strip()
-
-
-_BAD_FLAG = (flags.Error, AttributeError, KeyError, TypeError, ValueError)
 try:  # without --config, the default file and its overrides are read here
     _CONFIG = config_flags.DEFINE_config_file(
         "config", "configs/collect_small.py", "Collection config file (get_config()).")
-except _BAD_FLAG as e:
-    sys.exit(_flag_error(e))
+except cli.BAD_FLAG as e:
+    sys.exit(cli.flag_error(e, ""))
 _VALIDATE = flags.DEFINE_string("validate", None, "Validate this store and exit.")
 _REPAIR = flags.DEFINE_string(
     "repair_rewards", None, "Cap the progress in this store's rewards at laps x track length "
     "(episodes collected before that fix) and exit.")
-
-
-def parse_flags(argv):
-    """absl's parsing, with a bad flag or config override reported as one line."""
-    try:
-        return flags.FLAGS(argv)
-    except _BAD_FLAG as e:
-        sys.exit(_flag_error(e))
 
 
 def main(argv):
@@ -62,7 +36,7 @@ def main(argv):
         config = _CONFIG.value
         config.store  # noqa: B018 - a config file that failed to load raises only when read
     except Exception as e:  # noqa: BLE001 - any failure of the user's config file
-        sys.exit(f"error: cannot load --config: {_last_line(str(e))}")
+        sys.exit(f"error: cannot load --config: {cli.last_line(str(e))}")
     try:
         collect_lib.collect(config)
     except (ValueError, GameSetupError) as e:
@@ -70,4 +44,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main, flags_parser=parse_flags)
+    app.run(main, flags_parser=cli.flags_parser(""))

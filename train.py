@@ -9,47 +9,21 @@ be overridden: --config.train.steps=1000, --config.model.frozen_encoder=True, ..
 It restarts itself once with tcmalloc preloaded (jaxkart.malloc; JAXKART_MALLOC=system: not).
 """
 
-import ast
 import logging
 import sys
 
 from absl import app, flags
 from ml_collections import config_flags
 
-_BAD_FLAG = (flags.Error, AttributeError, KeyError, TypeError, ValueError)
-
-
-def _flag_error(error: Exception) -> str:
-    """absl's or ml_collections' error on a bad flag or config override, as one line."""
-    message = str(error)
-    if message[:1] in "'\"" and message[-1:] == message[:1]:  # a repr()'d message
-        message = ast.literal_eval(message)
-    if isinstance(error, AttributeError):
-        message = f"unknown config field {message}"
-    if "Traceback" in message:  # an error inside the config file: keep its last line
-        message = message.split("Traceback")[0] + _last_line(message)
-    return f"train.py: error: {' '.join(message.split())}"
-
-
-def _last_line(text):
-    return [line for line in text.splitlines() if line.strip()][-1].strip()
-
+from jaxkart import cli
 
 try:  # without --config, the default file and its overrides are read here
     config_flags.DEFINE_config_file("config", "configs/default.py", "Training config file.",
                                     lock_config=True)
-except _BAD_FLAG as e:
-    sys.exit(_flag_error(e))
+except cli.BAD_FLAG as e:
+    sys.exit(cli.flag_error(e, "train.py: "))
 flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and plots.")
 FLAGS = flags.FLAGS
-
-
-def parse_flags(argv):
-    """absl's parsing, with a bad flag or config override reported as one line."""
-    try:
-        return FLAGS(argv)
-    except _BAD_FLAG as e:
-        sys.exit(_flag_error(e))
 
 
 def main(argv):
@@ -67,7 +41,7 @@ def main(argv):
         config = FLAGS.config
         config.task  # noqa: B018 - a config file that failed to load raises only when read
     except Exception as e:  # noqa: BLE001 - any failure of the user's config file
-        sys.exit(f"train.py: error: cannot load --config: {_last_line(str(e))}")
+        sys.exit(f"train.py: error: cannot load --config: {cli.last_line(str(e))}")
     try:
         training.train_and_evaluate(config, FLAGS.workdir)
     except training.USER_ERRORS as e:
@@ -78,4 +52,4 @@ if __name__ == "__main__":
     from jaxkart import malloc
 
     malloc.reexec_with_tcmalloc()  # 1.3x faster steps (README, "Performance"); JAXKART_MALLOC=system
-    app.run(main, flags_parser=parse_flags)
+    app.run(main, flags_parser=cli.flags_parser("train.py: "))

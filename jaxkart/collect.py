@@ -157,9 +157,9 @@ def _learner(learner: str):
             config, variables = checkpoints.load_for_inference(workdir, "best")
         except Exception as e:  # noqa: BLE001 (a missing or incompatible checkpoint)
             raise workers.FatalTaskError(f"learner {learner}: {e}") from None
-        from jaxkart.evaluate import _checkpoint_step
+        from jaxkart.evaluate import checkpoint_step
 
-        step = _checkpoint_step(Path(workdir), "best")
+        step = checkpoint_step(Path(workdir), "best")
         if kind == "dt":
             from jaxkart import policy
 

@@ -511,7 +511,8 @@ def check_track(track: str) -> None:
         raise EvaluationError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
 
 
-def _checkpoint_step(workdir: Path, which: str) -> int | None:
+def checkpoint_step(workdir: Path, which: str) -> int | None:
+    """The step of a workdir's newest "best" or "latest" checkpoint (None: none saved)."""
     directory = workdir / ("best" if which == "best" else "checkpoints")
     steps = [int(p.name) for p in directory.iterdir() if p.name.isdigit()] \
         if directory.is_dir() else []
@@ -554,7 +555,7 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
         raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
                               f"does not fit its model ({first}); {hint}") from None
     return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
-                   checkpoint_step=_checkpoint_step(Path(spec.workdir), spec.which))
+                   checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
 
 
 def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
@@ -594,7 +595,7 @@ def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
         raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
                               f"does not fit its model ({first}); {hint}") from None
     return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
-                   checkpoint_step=_checkpoint_step(Path(spec.workdir), spec.which))
+                   checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
 
 
 def _check_finite(spec: ControllerSpec, variables, hint: str) -> None:

@@ -23,7 +23,6 @@ import ctypes
 import mmap
 import os
 import struct
-import threading
 from pathlib import Path
 
 ORIGIN_US = 1_000_000_000 * 1_000_000  # the virtual clock's origin: 2001-09-09 (any fixed value)
@@ -44,8 +43,7 @@ _GETTIMEOFDAY = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(_Timeval), ctypes.
 
 class _Clock:
     def __init__(self):
-        self.now_us = ORIGIN_US
-        self.lock = threading.Lock()
+        self.now_us = ORIGIN_US  # read by the game's gettimeofday, set under the GIL
         self.installed: str | None = None  # the library whose clock was replaced
         self.calls = 0
         self.callback = _GETTIMEOFDAY(self._gettimeofday)  # kept alive: the game holds it
@@ -59,6 +57,7 @@ class _Clock:
 
 
 CLOCK = _Clock()
+_LIBC = ctypes.CDLL(None)  # the C library the game shares with this process (its rand())
 
 
 def _elf_relocations(path: Path, symbol: bytes) -> list[int]:
@@ -132,15 +131,13 @@ def install() -> None:
 
 def start_race(seed: int) -> None:
     """Before a race starts: the clock to its origin, the C library's rand() seeded by `seed`."""
-    with CLOCK.lock:
-        CLOCK.now_us = ORIGIN_US
-    ctypes.CDLL(None).srand(ctypes.c_uint(int(seed) & 0xFFFFFFFF))
+    CLOCK.now_us = ORIGIN_US
+    _LIBC.srand(ctypes.c_uint(int(seed) & 0xFFFFFFFF))
 
 
 def advance(seconds: float) -> None:
     """Moves the virtual clock on by `seconds` (one game step, before the step is drawn)."""
-    with CLOCK.lock:
-        CLOCK.now_us += int(round(seconds * 1_000_000))
+    CLOCK.now_us += int(round(seconds * 1_000_000))
 
 
 def now() -> float:
