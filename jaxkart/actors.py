@@ -167,6 +167,52 @@ class MixtureActor(Actor):
                 "learner": self.learner.describe()}
 
 
+class ExplorationActor(Actor):
+    """Any actor with temporally correlated steering noise: exploration for closed-loop rollouts
+    (the Online DT's stochastic rollouts, here as noise on a deterministic policy).
+
+    An Ornstein-Uhlenbeck process (mean 0, stationary std sigma, correlation time 1/theta steps)
+    is added to the actor's steer, clipped to [-1, 1]. Correlated noise moves the kart onto
+    other lines through a corner, which independent per-step noise averages away. sigma is drawn
+    per episode from its seed, U(0, 1)^2 * max_sigma (as the coach's noise levels), so a batch
+    of episodes spans gentle to wild; a rerun is the same episode. The wrapped actor observes
+    the executed (noisy) action, so a DT's context holds what was really done.
+    """
+
+    def __init__(self, actor: Actor, max_sigma: float, theta: float = 0.1):
+        if max_sigma < 0 or not 0.0 < theta <= 1.0:
+            raise ValueError(f"exploration needs max_sigma >= 0 and theta in (0, 1], not "
+                             f"{max_sigma}, {theta}")
+        self.actor, self.max_sigma, self.theta = actor, float(max_sigma), float(theta)
+        self.name = actor.name
+        self.env_controller = actor.env_controller
+        self.sigma, self._x, self.rng = 0.0, 0.0, np.random.default_rng(0)
+
+    def reset(self, seed, target_return=None):
+        self.rng = np.random.default_rng([int(seed), 0xE4910])
+        self.sigma = float(self.rng.uniform() ** 2 * self.max_sigma)
+        self._x = 0.0
+        self.actor.reset(seed, target_return)
+
+    def act(self, obs, info):
+        action = self.actor.act(obs, info)
+        if action is None or self.sigma == 0.0:
+            return action
+        decay = 1.0 - self.theta
+        self._x = decay * self._x + self.sigma * np.sqrt(1.0 - decay ** 2) * self.rng.normal()
+        return dict(action, steer=float(np.clip(float(action["steer"]) + self._x, -1.0, 1.0)))
+
+    def observe(self, executed, reward):
+        self.actor.observe(executed, reward)
+
+    def labels(self):
+        return self.actor.labels()
+
+    def describe(self):
+        return {**self.actor.describe(), "steer_noise": self.sigma,
+                "steer_noise_max": self.max_sigma}
+
+
 class ExpertLabels(Actor):
     """Any actor driving alone, with the expert's action recorded beside each step as a label
     (DAgger with beta = 0, or the ODT-style self-generated episodes with coach labels)."""

@@ -44,6 +44,7 @@ class EpisodeSpec:
     target_return: float | None = None  # dt: its first return-to-go
     perturb_max_steps: int = 0  # a random start perturbation of 1 to this many steps (0: none)
     round: int = 0  # the closed-loop round that collected it (bookkeeping)
+    steer_noise: float = 0.0  # exploration: the learner's correlated steer noise, max sigma
 
 
 CONTROLLERS = ("coach", "ai", "learner")
@@ -57,8 +58,9 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes),
-    perturb_max_steps=15, round=1, episodes=N). Every step of a learner episode stores the
-    coach's action as a label ("expert_actions") and whether the coach acted ("expert_acted").
+    perturb_max_steps=15, round=1, steer_noise=0.3 (optional exploration: the learner's
+    correlated steer noise), episodes=N). Every step of a learner episode stores the coach's
+    action as a label ("expert_actions") and whether the coach acted ("expert_acted").
     """
     specs = []
     for group in config.schedule:
@@ -80,7 +82,10 @@ def expand_schedule(config) -> list[EpisodeSpec]:
                 raise ValueError(f"a DT learner group ({learner}) needs target_returns=[...]")
             extra = dict(learner=learner, beta=beta,
                          perturb_max_steps=int(group.get("perturb_max_steps", 0)),
-                         round=int(group.get("round", 0)))
+                         round=int(group.get("round", 0)),
+                         steer_noise=float(group.get("steer_noise", 0.0)))
+            if extra["steer_noise"] < 0:
+                raise ValueError(f"steer_noise must be >= 0, not {extra['steer_noise']}")
         targets = list(group.get("target_returns", [])) or [None]
         for i in range(int(group["episodes"])):
             index = len(specs)
@@ -95,7 +100,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
 
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
-                  for f in ("learner", "beta", "target_return", "perturb_max_steps", "round")}
+                  for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
+                            "steer_noise")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -143,7 +149,10 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
     coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
     if spec.controller == "coach":
         return coach
-    return actors.MixtureActor(coach, _learner(spec.learner), beta=spec.beta)
+    learner = _learner(spec.learner)
+    if spec.steer_noise > 0:
+        learner = actors.ExplorationActor(learner, spec.steer_noise)
+    return actors.MixtureActor(coach, learner, beta=spec.beta)
 
 
 def _learner(learner: str):
@@ -157,7 +166,7 @@ def _learner(learner: str):
             config, variables = checkpoints.load_for_inference(workdir, "best")
         except Exception as e:  # noqa: BLE001 (a missing or incompatible checkpoint)
             raise workers.FatalTaskError(f"learner {learner}: {e}") from None
-        from jaxkart.evaluate import checkpoint_step
+        from jaxkart.evaluation.checks import checkpoint_step
 
         step = checkpoint_step(Path(workdir), "best")
         if kind == "dt":
@@ -198,7 +207,7 @@ def episode_meta(actor, result, spec: EpisodeSpec, settings: dict) -> dict:
 def run_episode(spec: EpisodeSpec, store_dir: str) -> dict:
     """Plays one scheduled episode and writes it to the store; returns its metadata."""
     from jaxkart import rollout, workers
-    from jaxkart.evaluate import perturbation
+    from jaxkart.evaluation.protocol import perturbation
 
     settings = _WORKER["settings"]
     actor = make_actor(spec, settings["difficulty"])
@@ -333,26 +342,46 @@ def _check_schedule(store: Path, config, specs: list[EpisodeSpec]) -> None:
     fileio.write_json(path, record)
 
 
-def collect(config) -> dict:
+def parse_shard(text: str) -> tuple[int, int]:
+    """"i/n" -> (i, n), 0 <= i < n: a shard of the schedule (episodes with index % n == i)."""
+    i, sep, n = str(text).partition("/")
+    try:
+        shard = (int(i), int(n))
+    except ValueError:
+        shard = None
+    if not sep or shard is None or not 0 <= shard[0] < shard[1]:
+        raise ValueError(f"--shard must be i/n with 0 <= i < n (e.g. 0/2 and 1/2 on two "
+                         f"machines), not {text!r}")
+    return shard
+
+
+def collect(config, shard: tuple[int, int] = (0, 1)) -> dict:
     """Runs the schedule of `config` until every episode is in the store; returns a summary.
 
+    shard (i, n): only the episodes with index % n == i, so n processes (on machines that share
+    the store's filesystem) fill one store together, each episode once; each shard resumes
+    like a whole collection, and the store ends as one unsharded collection would leave it.
     Everything is checked before anything is written: the config's fields, the track, the
     store's schedule and its episodes (ValueError, one line)."""
     from tqdm import tqdm
 
+    index, count = shard
     specs = _check_config(config)
     store = Path(config.store)
     _check_schedule(store, config, specs)
-    removed = episode_store.remove_partial_episodes(store)
+    mine = [s for s in specs if s.index % count == index]
+    removed = episode_store.remove_partial_episodes(
+        store, None if count == 1 else [episode_store.episode_name(s.index) for s in mine])
     done = set(episode_store.finished_episode_names(store))
-    todo = [s for s in specs if episode_store.episode_name(s.index) not in done]
+    todo = [s for s in mine if episode_store.episode_name(s.index) not in done]
     workers_count = int(config.workers) or os.cpu_count() or 1
     workers_count = max(1, min(workers_count, len(todo))) if todo else 1
-    print(f"collect: {len(specs)} episodes in {store}: {len(specs) - len(todo)} done, "
+    part = f" (shard {index}/{count}: {len(mine)} of them)" if count > 1 else ""
+    print(f"collect: {len(specs)} episodes in {store}{part}: {len(mine) - len(todo)} done, "
           f"{len(todo)} to run on {workers_count} worker(s)"
           + (f"; removed {len(removed)} partial" if removed else ""), flush=True)
     start = time.monotonic()
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), unit="ep",
+    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), unit="ep",
                dynamic_ncols=True, disable=None)
 
     def finished(spec, meta):
@@ -369,12 +398,13 @@ def collect(config) -> dict:
             [f"episode {s.index}" for s in todo], workers=workers_count,
             initializer=_worker_init, initargs=(_race_settings(config),), bar=bar,
             on_result=finished, on_error=bar.write)
-    finally:
-        episode_store.remove_partial_episodes(store)  # left by workers that died
+    finally:  # left by workers that died
+        episode_store.remove_partial_episodes(
+            store, None if count == 1 else [episode_store.episode_name(s.index) for s in mine])
         bar.close()
     frames = sum(done_steps)
     elapsed = time.monotonic() - start
-    summary = {"store": str(store), "episodes": len(specs), "ran": len(todo) - len(failed),
+    summary = {"store": str(store), "episodes": len(mine), "ran": len(todo) - len(failed),
                "failed": failed, "frames": frames, "seconds": round(elapsed, 1),
                "frames_per_s": round(frames / elapsed, 2) if elapsed > 0 else None}
     print(f"collect: ran {summary['ran']} episodes, {frames} frames in {elapsed:.1f} s "

@@ -29,7 +29,7 @@ import os
 import shutil
 import threading
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -280,13 +280,21 @@ def finished_episode_names(store_dir: str | os.PathLike) -> list[str]:
                   if p.name.startswith(EPISODE_PREFIX) and (p / META_FILE).is_file())
 
 
-def remove_partial_episodes(store_dir: str | os.PathLike) -> list[str]:
-    """Deletes temporary entries left by an interrupted writer; returns their names."""
+def remove_partial_episodes(store_dir: str | os.PathLike,
+                            names: Iterable[str] | None = None) -> list[str]:
+    """Deletes temporary entries left by an interrupted writer; returns their names.
+
+    names: only those of these episodes (a collection shard's own: other shards filling the
+    same store may be writing theirs). None: every one.
+    """
     store_dir = Path(store_dir)
     if not store_dir.is_dir():
         return []
+    own = None if names is None else {TMP_PREFIX + name + ".tmp-" for name in names}
     removed = []
     for p in store_dir.iterdir():
+        if own is not None and p.name[:p.name.find(".tmp-") + 5] not in own:
+            continue
         if p.name.startswith(TMP_PREFIX + EPISODE_PREFIX) and ".tmp-" in p.name:
             shutil.rmtree(p, ignore_errors=True)
             removed.append(p.name)

@@ -93,6 +93,31 @@ def test_bad_beta_is_refused():
         actors.MixtureActor(Constant(1, "e"), Constant(0, "l"), 1.5)
 
 
+def test_exploration_noise_is_correlated_seeded_and_seen_by_the_actor():
+    steers = {}
+    for seed in (3, 3, 4):
+        actor = Constant(0.0, "l")
+        explorer = actors.ExplorationActor(actor, max_sigma=0.5, theta=0.1)
+        result = rollout.run_episode(FakeEnv(600), explorer, seed=seed, record=True)
+        executed = result.arrays["actions"][:, 0]
+        # The wrapped actor is told the noisy action that was executed.
+        assert [s for s, _ in actor.seen] == list(executed)
+        assert 0.0 < explorer.sigma <= 0.5 and explorer.describe()["steer_noise"] == explorer.sigma
+        assert np.all(np.abs(executed) <= 1.0)
+        # Correlated (an OU process with a 10-step correlation time), not white noise.
+        assert np.corrcoef(executed[:-1], executed[1:])[0, 1] > 0.7
+        assert 0.3 * explorer.sigma < executed.std() < 2.0 * explorer.sigma
+        steers.setdefault(seed, []).append(executed)
+    np.testing.assert_array_equal(*steers[3])  # the seed fixes the episode
+    assert (steers[4][0] != steers[3][0]).any()
+    # No noise: the actor's own actions.
+    plain = rollout.run_episode(FakeEnv(50), actors.ExplorationActor(Constant(0.25, "l"), 0.0),
+                                seed=3, record=True)
+    assert list(plain.arrays["actions"][:, 0]) == [0.25] * 50
+    with pytest.raises(ValueError, match="max_sigma"):
+        actors.ExplorationActor(Constant(0, "l"), -0.1)
+
+
 def test_episode_loop_aligns_steps_and_applies_the_perturbation():
     actor = Constant(0.25, "a")
     result = rollout.run_episode(FakeEnv(12), actor, seed=0, record=True,
@@ -116,12 +141,13 @@ def test_schedule_learner_groups_and_their_record():
         schedule = [dict(controller="coach", drift=True, noise_level=0.0, episodes=1),
                     dict(controller="learner", learner="dt:runs/x", beta=0.25,
                          target_returns=[280, 300], perturb_max_steps=15, round=2,
-                         episodes=3)]
+                         steer_noise=0.3, episodes=3)]
 
     specs = collect.expand_schedule(Config)
     assert [s.controller for s in specs] == ["coach", "learner", "learner", "learner"]
     assert [s.target_return for s in specs[1:]] == [280.0, 300.0, 280.0]
     assert specs[1].beta == 0.25 and specs[1].round == 2 and specs[1].perturb_max_steps == 15
+    assert specs[1].steer_noise == 0.3 and specs[0].steer_noise == 0.0
     # A coach episode's record has no closed-loop fields (older stores still match).
     assert set(collect.spec_record(specs[0])) == {"index", "controller", "drift", "noise_level",
                                                   "seed"}
@@ -130,7 +156,9 @@ def test_schedule_learner_groups_and_their_record():
                        (dict(controller="learner", learner="dt:runs/x", episodes=1),
                         "target_returns"),
                        (dict(controller="learner", learner="planner:x", beta=2, episodes=1),
-                        "beta")):
+                        "beta"),
+                       (dict(controller="learner", learner="planner:x", steer_noise=-1,
+                             episodes=1), "steer_noise")):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match=match):
             collect.expand_schedule(Config)

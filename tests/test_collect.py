@@ -163,3 +163,49 @@ def test_unknown_controller_is_a_one_line_error(tmp_path):
     proc = run_collect(config)
     assert proc.returncode != 0 and "unknown controller 'robot'" in proc.stderr
     assert not (tmp_path / "s").exists()
+
+
+def _store_arrays(store):
+    """{episode: {array: ndarray}} and the metas (without timings) of a store."""
+    out = {}
+    for name in episode_store.finished_episode_names(store):
+        arrays = {p.stem: np.load(p, allow_pickle=False)
+                  for p in sorted((store / name).glob("*.npy"))}
+        meta = episode_store.read_meta(store / name)
+        out[name] = (arrays, {k: v for k, v in meta.items() if not k.endswith("_s")})
+    return out
+
+
+@pytest.mark.game
+def test_two_shards_in_parallel_fill_one_store_as_one_collection(tmp_path):
+    """Shards 0/2 and 1/2, run side by side, give exactly the episodes of one unsharded run:
+    the same names and seeds, bit-identical arrays (frames included), no duplicates."""
+    schedule = ("[dict(controller='coach', drift=True, noise_level=1.0, episodes=3), "
+                "dict(controller='ai', episodes=1)]")
+    whole, shared = tmp_path / "whole", tmp_path / "shared"
+    one = write_collect_config(tmp_path / "one.py", whole, schedule, max_steps=70, workers=1)
+    both = write_collect_config(tmp_path / "both.py", shared, schedule, max_steps=70, workers=1)
+    assert run_collect(one).returncode == 0
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    procs = [subprocess.Popen([sys.executable, "collect.py", "--config", str(both),
+                               f"--shard={i}/2"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-500:] for o in outs]
+    assert "shard 0/2: 2 of them" in outs[0][0] and "shard 1/2: 2 of them" in outs[1][0]
+    a, b = _store_arrays(whole), _store_arrays(shared)
+    assert sorted(a) == sorted(b) == [episode_store.episode_name(i) for i in range(4)]
+    for name in a:
+        assert a[name][1] == b[name][1], name
+        assert a[name][0].keys() == b[name][0].keys()
+        for key in a[name][0]:
+            np.testing.assert_array_equal(a[name][0][key], b[name][0][key], err_msg=name + key)
+    assert not [p for p in shared.iterdir() if ".tmp-" in p.name]
+    # A rerun of a finished shard runs nothing; a bad shard is one line and writes nothing.
+    again = subprocess.run([sys.executable, "collect.py", "--config", str(both), "--shard=1/2"],
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "2 done, 0 to run" in again.stdout
+    bad = subprocess.run([sys.executable, "collect.py", "--config", str(one), "--shard=2/2"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--shard must be i/n" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1

@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxkart import evaluate as ev
+from jaxkart.evaluation import checks, episodes, report
+from jaxkart.evaluation.protocol import (
+    UNPERTURBED,
+    EvaluationError,
+    Protocol,
+    parse_controller,
+    parse_controllers,
+    perturbation,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +81,7 @@ def test_summary_statistics_match_plain_python(tmp_path):
         expected[name] = (steps, returns, finished, rescues)
     rng.shuffle(records)  # rows come in order of first appearance, runs in any order
 
-    rows = ev.summarize(records)
+    rows = report.summarize(records)
     assert sorted(row["controller"] for row in rows) == ["fast", "one", "slow"]
     for row in rows:
         steps, returns, finished, rescues = expected[row["controller"]]
@@ -89,10 +97,10 @@ def test_summary_statistics_match_plain_python(tmp_path):
         assert row["mean_rescues"] == pytest.approx(sum(rescues) / len(rescues))
 
     # The files: one row per controller in each table, plots non-empty PNGs.
-    protocol = ev.Protocol()
-    unperturbed = [dict(_record(name, 0, 600, 280.0, True, 0), run=ev.UNPERTURBED)
+    protocol = Protocol()
+    unperturbed = [dict(_record(name, 0, 600, 280.0, True, 0), run=UNPERTURBED)
                    for name in ("fast", "slow", "one")]
-    summary = ev.write_results(tmp_path, records, unperturbed, protocol, runs=7)
+    summary = report.write_results(tmp_path, records, unperturbed, protocol, runs=7)
     markdown = (tmp_path / "results.md").read_text()
     for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
         assert sorted(r[0] for r in table_rows(markdown, heading)) == ["fast", "one", "slow"]
@@ -106,30 +114,30 @@ def test_summary_statistics_match_plain_python(tmp_path):
 
 
 def test_parse_controllers():
-    specs = ev.parse_controllers("coach,coach_drift,ai,dt:runs/full,mine=dt:runs/full@latest")
+    specs = parse_controllers("coach,coach_drift,ai,dt:runs/full,mine=dt:runs/full@latest")
     assert [s.name for s in specs] == ["coach", "coach_drift", "ai", "dt:full", "mine"]
     assert [s.kind for s in specs] == ["coach", "coach_drift", "ai", "dt", "dt"]
     assert specs[3].which == "best" and specs[4].which == "latest"
     assert specs[3].workdir == "runs/full"  # relative to the repository: results name no machine
     assert [s.render for s in specs] == [False, False, False, True, True]
-    assert ev.parse_controller("dt:runs/full@latest").name == "dt:full@latest"
-    with pytest.raises(ev.EvaluationError, match="unknown controller 'coachh'"):
-        ev.parse_controllers(["coachh"])
-    with pytest.raises(ev.EvaluationError, match="@best or @latest"):
-        ev.parse_controllers(["dt:runs/full@newest"])
-    with pytest.raises(ev.EvaluationError, match="both named"):
-        ev.parse_controllers(["dt:a/full", "dt:b/full"])
+    assert parse_controller("dt:runs/full@latest").name == "dt:full@latest"
+    with pytest.raises(EvaluationError, match="unknown controller 'coachh'"):
+        parse_controllers(["coachh"])
+    with pytest.raises(EvaluationError, match="@best or @latest"):
+        parse_controllers(["dt:runs/full@newest"])
+    with pytest.raises(EvaluationError, match="both named"):
+        parse_controllers(["dt:a/full", "dt:b/full"])
     # A DT's own target return: in its default name, its description and its runs.
-    own, named, plain = ev.parse_controllers("dt:runs/full#target=300,hi=dt:runs/full@latest"
+    own, named, plain = parse_controllers("dt:runs/full#target=300,hi=dt:runs/full@latest"
                                              "#target=1e3,dt:runs/full@latest")
     assert (own.name, own.which, own.target_return) == ("dt:full#target=300", "best", 300.0)
     assert (named.name, named.which, named.target_return) == ("hi", "latest", 1000.0)
     assert own.workdir == plain.workdir and plain.target_return is None
     assert own.describe()["target_return"] == 300.0 and "target_return" not in plain.describe()
-    protocol = ev.Protocol(target_return=500.0)
+    protocol = Protocol(target_return=500.0)
     assert [s.effective_target_return(protocol) for s in (own, named, plain)] == [300, 1000, 500]
     # ... and its drift threshold, alone or with a target, in either order.
-    low, both, swapped = ev.parse_controllers(
+    low, both, swapped = parse_controllers(
         "dt:runs/full#drift_threshold=-1.5,b=dt:runs/full#target=300#drift_threshold=-1,"
         "c=dt:runs/full@latest#drift_threshold=-1#target=300")
     assert (low.name, low.drift_threshold, low.target_return) == (
@@ -143,14 +151,14 @@ def test_parse_controllers():
                          ("dt:runs/full#drift_threshold=nan", "drift_threshold=<a number>"),
                          ("planner:runs/p#target=300", "dt: controllers only"),
                          ("planner:runs/p#drift_threshold=-1", "dt: controllers only")):
-        with pytest.raises(ev.EvaluationError, match=message):
-            ev.parse_controller(bad)
+        with pytest.raises(EvaluationError, match=message):
+            parse_controller(bad)
 
 
 def test_perturbation_depends_on_the_seed_only():
-    a, b = ev.perturbation(1234), ev.perturbation(1234)
+    a, b = perturbation(1234), perturbation(1234)
     np.testing.assert_array_equal(a, b)
-    draws = [ev.perturbation(1234 + r, 15) for r in range(50)]
+    draws = [perturbation(1234 + r, 15) for r in range(50)]
     assert all(1 <= len(d) <= 15 and np.all(np.abs(d) <= 1) for d in draws)
     assert len({len(d) for d in draws}) > 5
 
@@ -167,6 +175,35 @@ def test_errors_without_the_game(tmp_path):
     assert_one_line_error(evaluate_py("--controllers", "coach", "--out", tmp_path / "mine"),
                           "refusing to write")
     assert os.listdir(tmp_path / "mine") == ["notes.txt"]
+
+
+def test_plan_jobs_plays_only_what_is_missing(tmp_path):
+    coach, dt = parse_controllers(["coach", "tiny=dt:runs/tiny"])
+    protocol = Protocol()
+
+    def planned():
+        return [(j.controller.name, j.run, j.seed, j.perturb, j.render, j.record_path is not None,
+                 j.video_path is not None)
+                for j in episodes.plan_jobs(tmp_path, [coach, dt], protocol, 2, "gif")]
+
+    # The coach's video is a rendered replay of run 0; the DT's comes from its rendered run 0.
+    assert planned() == [("coach", 0, 1234, True, False, True, False),
+                         ("coach", 0, 1234, True, True, False, True),
+                         ("coach", 1, 1235, True, False, True, False),
+                         ("coach", None, 1234, False, False, True, False),
+                         ("tiny", 0, 1234, True, True, True, True),
+                         ("tiny", 1, 1235, True, True, True, False),
+                         ("tiny", None, 1234, False, True, True, False)]
+    for spec in (coach, dt):
+        for run in (0, 1, None):
+            path = episodes.run_path(tmp_path, spec, run)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"steps": 600}))
+        episodes.video_path(tmp_path, spec, "gif").parent.mkdir(exist_ok=True)
+        episodes.video_path(tmp_path, spec, "gif").write_bytes(b"GIF89a")
+    assert planned() == []
+    episodes.run_path(tmp_path, dt, 1).write_text("{\"steps\": 6")  # unreadable: redone
+    assert planned() == [("tiny", 1, 1235, True, True, True, False)]
 
 
 # --- the real game --------------------------------------------------------------------------
@@ -202,7 +239,7 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
     assert unperturbed["return"] not in (coach[0]["return"], coach[1]["return"])
     # ... the same perturbation for every controller that takes actions; none for the AI.
     drift = record("coach_drift", "run_0000")
-    assert drift["perturb_steps"] == coach[0]["perturb_steps"] == len(ev.perturbation(1234))
+    assert drift["perturb_steps"] == coach[0]["perturb_steps"] == len(perturbation(1234))
     assert record("ai", "run_0000")["perturb_steps"] == 0
     # Drift steps: the drift-off coach never drifts; the AI's actions are not seen.
     assert all(r["drift_steps"] == 0 for r in coach)
@@ -222,8 +259,8 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
     runs_after = file_states(out / "runs")
     assert set(runs_after) - set(runs_before) == {"coach/run_0001.json", "ai/unperturbed.json"}
     assert {k: runs_after[k] for k in runs_before} == runs_before
-    # Redone runs are the same runs: the coach is deterministic, and every AI episode is its
-    # process's first race (the AI's race depends on the races run before it in a process).
+    # Redone runs are the same runs: the coach is deterministic, and every race (the AI's too)
+    # depends on its seed alone, whatever races its worker ran before.
     timing = ("wall_s", "steps_per_s", "actor_s", "env_s")
     for redone, original in ((record("coach", "run_0001"), coach[1]),
                              (record("ai", "unperturbed"), ai_unperturbed)):
@@ -290,7 +327,7 @@ def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
                for r in records)
     perturbed, unperturbed = records
     # The time limit cuts the perturbation short: it starts after the ~50-step countdown.
-    assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
+    assert perturbed["perturb_steps"] == min(len(perturbation(1234)),
                                              60 - perturbed["perturb_start"])
     assert unperturbed["perturb_steps"] == 0 and perturbed["return"] != unperturbed["return"]
     controllers = json.loads((out / "evaluation.json").read_text())["controllers"]
@@ -313,29 +350,29 @@ def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
 def test_incompatible_checkpoints_are_refused(dt_workdir, monkeypatch):
     from jaxkart import checkpoints
 
-    spec = ev.parse_controller(f"dt:{dt_workdir}")
-    checked = ev.check_dt(spec, ev.Protocol())
+    spec = parse_controller(f"dt:{dt_workdir}")
+    checked = checks.check_dt(spec, Protocol())
     assert checked.checkpoint_step == 1 and checked.image_shape == (96, 128, 3)
     config, variables = checkpoints.load_for_inference(dt_workdir)
 
     wider = config.copy_and_resolve_references()
     wider.model.embed_dim = 48  # the variables are for 32
     monkeypatch.setattr(checkpoints, "load_for_inference", lambda *a: (wider, variables))
-    with pytest.raises(ev.EvaluationError, match="does not fit its model.*train.py"):
-        ev.check_dt(spec, ev.Protocol())
+    with pytest.raises(EvaluationError, match="does not fit its model.*train.py"):
+        checks.check_dt(spec, Protocol())
     autoencoder = config.copy_and_resolve_references()
     autoencoder.task = "autoencoder"
     monkeypatch.setattr(checkpoints, "load_for_inference", lambda *a: (autoencoder, variables))
-    with pytest.raises(ev.EvaluationError, match="not a Decision Transformer"):
-        ev.check_dt(spec, ev.Protocol())
+    with pytest.raises(EvaluationError, match="not a Decision Transformer"):
+        checks.check_dt(spec, Protocol())
 
 
 def test_sign_test_matches_the_binomial_tail():
-    assert ev.sign_test_p(0, 0) == 1.0
-    assert ev.sign_test_p(5, 5) == 1.0
-    assert ev.sign_test_p(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
-    assert ev.sign_test_p(2, 10) == ev.sign_test_p(10, 2)
-    assert ev.sign_test_p(20, 0) == pytest.approx(2 / 2 ** 20)
+    assert report.sign_test_p(0, 0) == 1.0
+    assert report.sign_test_p(5, 5) == 1.0
+    assert report.sign_test_p(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert report.sign_test_p(2, 10) == report.sign_test_p(10, 2)
+    assert report.sign_test_p(20, 0) == pytest.approx(2 / 2 ** 20)
 
 
 def test_paired_compares_run_by_run_with_the_coaches(tmp_path):
@@ -346,24 +383,24 @@ def test_paired_compares_run_by_run_with_the_coaches(tmp_path):
                # the AI is not perturbed: it pairs with nothing
                + [dict(_record("ai", i, 650, 0.0, True, 0), kind="ai", perturbed=False)
                   for i in range(5)])
-    rows = ev.paired(records)
+    rows = report.paired(records)
     assert [(r["controller"], r["reference"]) for r in rows] == [("dt", "coach")]
     (row,) = rows
     diffs = [d - c for d, c in zip(dt, coach, strict=True)]
     assert (row["faster"], row["tied"], row["slower"], row["pairs"]) == (3, 1, 1, 5)
     assert row["median_difference"] == statistics.median(diffs)
     assert row["mean_difference"] == pytest.approx(statistics.mean(diffs))
-    assert row["sign_test_p"] == pytest.approx(ev.sign_test_p(3, 1))
+    assert row["sign_test_p"] == pytest.approx(report.sign_test_p(3, 1))
     # a DT named "coach" is not a reference; without a coach there is no comparison
     renamed = [dict(r, kind="dt") if r["controller"] == "coach" else r for r in records]
-    assert ev.paired(renamed) == []
-    unperturbed = [dict(_record(n, 0, 600, 280.0, True, 0), run=ev.UNPERTURBED)
+    assert report.paired(renamed) == []
+    unperturbed = [dict(_record(n, 0, 600, 280.0, True, 0), run=UNPERTURBED)
                    for n in ("coach", "dt", "ai")]
-    summary = ev.write_results(tmp_path, records, unperturbed, ev.Protocol(), runs=5)
+    summary = report.write_results(tmp_path, records, unperturbed, Protocol(), runs=5)
     assert summary["paired"] == rows
     table = table_rows((tmp_path / "results.md").read_text(), "## Paired with the coaches")
     assert table == [["dt", "coach", "5", "3", "1", "1", "-2", "-2.40",
-                      f"{ev.sign_test_p(3, 1):.3g}"]]
+                      f"{report.sign_test_p(3, 1):.3g}"]]
 
 
 def test_drift_share_counts_the_executed_drift_steps(tmp_path):
@@ -374,12 +411,12 @@ def test_drift_share_counts_the_executed_drift_steps(tmp_path):
                   for i in range(2)]
                + [_record("old", 0, 600, 0.0, True, 0),
                   dict(_record("old", 1, 600, 0.0, True, 0), drift_steps=10)])
-    rows = {row["controller"]: row for row in ev.summarize(records)}
+    rows = {row["controller"]: row for row in report.summarize(records)}
     assert rows["coach_drift"]["drift_share"] == pytest.approx(178 / 1800)
     assert rows["ai"]["drift_share"] is None and rows["old"]["drift_share"] is None
-    unperturbed = [dict(_record(n, 0, 600, 0.0, True, 0), run=ev.UNPERTURBED)
+    unperturbed = [dict(_record(n, 0, 600, 0.0, True, 0), run=UNPERTURBED)
                    for n in ("coach_drift", "ai", "old")]
-    ev.write_results(tmp_path, records, unperturbed, ev.Protocol(), runs=3)
+    report.write_results(tmp_path, records, unperturbed, Protocol(), runs=3)
     table = {r[0]: r for r in table_rows((tmp_path / "results.md").read_text(), "## Steps")}
     assert (table["coach_drift"][-1], table["ai"][-1], table["old"][-1]) == ("0.099", "-", "-")
     with open(tmp_path / "runs.csv") as f:

@@ -14,4 +14,4 @@ from configs.lighthouse import stages as s
 
 
 def stages():
-    return s.base() + s.planner_lane() + s.dt_lane() + [s.report()]
+    return s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane() + [s.report()]

@@ -9,7 +9,12 @@ data of round 0), from a random start perturbation of up to 15 steps.
 "dtN": round N of the DriftModel (the Online DT's way): round N-1's DT drives alone
 (beta 0) at several target returns around and above the evaluation's 285 (exploration by the
 return asked for, and by the start perturbation); the coach still labels every step.
-Race seeds are ones no evaluation uses (30_000 / 40_000 + 1000 N + i; evaluations: 1234 + r).
+"dtxN": round N of the exploring lane (the Online DT's stochastic rollouts): the model of round
+N-1 of that lane (round 0: the offline DriftModel) drives alone at targets up to above the best
+return in the data, with correlated steering noise (actors.ExplorationActor, max sigma
+EXPLORE_NOISE) and a start perturbation; twice as many episodes as "dtN".
+Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 + 1000 N + i; evaluations:
+1234 + r).
 """
 
 from configs import collect_small
@@ -17,6 +22,9 @@ from configs.lighthouse import dt, paths, planner
 
 EPISODES = 30
 DT_TARGETS = (270.0, 285.0, 300.0, 315.0)
+EXPLORE_EPISODES = 60
+EXPLORE_TARGETS = (285.0, 300.0, 315.0)
+EXPLORE_NOISE = 0.4
 
 
 def get_config(arg="planner1"):
@@ -30,7 +38,7 @@ def get_config(arg="planner1"):
                                 learner=f"planner:{planner.workdir(n - 1)}", beta=0.5 ** n,
                                 drift=True, perturb_max_steps=15, round=n, episodes=EPISODES)]
         return config
-    if arg.startswith("dt"):
+    if arg.startswith("dt") and not arg.startswith("dtx"):
         n = int(arg[len("dt"):])
         config.store = f"{paths.DAGGER_DATA}/dt_r{n}"
         config.base_seed = 40_000 + 1000 * n
@@ -38,4 +46,13 @@ def get_config(arg="planner1"):
                                 beta=0.0, drift=True, target_returns=list(DT_TARGETS),
                                 perturb_max_steps=15, round=n, episodes=EPISODES)]
         return config
-    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN or dtN")
+    if arg.startswith("dtx"):
+        n = int(arg[len("dtx"):])
+        config.store = f"{paths.DAGGER_DATA}/dtx_r{n}"
+        config.base_seed = 50_000 + 1000 * n
+        config.schedule = [dict(controller="learner", learner=f"dt:{dt.explore_workdir(n - 1)}",
+                                beta=0.0, drift=True, target_returns=list(EXPLORE_TARGETS),
+                                perturb_max_steps=15, steer_noise=EXPLORE_NOISE, round=n,
+                                episodes=EXPLORE_EPISODES)]
+        return config
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN or dtxN")

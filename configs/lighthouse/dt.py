@@ -12,6 +12,10 @@ planner's (frozen, its embeddings cached once for all runs).
 on the coach's data and the DT's own episodes of rounds 1..N, with their true rewards and
 returns-to-go. "drift_rN_expert": the same, but on the DT's episodes the targets are the
 coach's labels (DAgger's way); the context keeps the executed actions.
+"drift_xN": the exploring lane's round N: 800 more steps from that lane's round N-1 (round 0:
+drift_k60) on the coach's data and the lane's explored episodes (dagger_collect.py:dtxN) with
+their true returns; the best tenth of the training episodes by return counts three times
+(the Online DT's buffer keeps the best trajectories).
 """
 
 from configs import drift, nodrift
@@ -30,6 +34,10 @@ def workdir(round_: int, labels: str = "executed") -> str:
     return f"{paths.CLOSED}/drift_r{round_}" + ("_expert" if labels != "executed" else "")
 
 
+def explore_workdir(round_: int) -> str:
+    return f"{paths.RUNS}/drift_k60" if round_ == 0 else f"{paths.CLOSED}/drift_x{round_}"
+
+
 def get_config(arg="drift_k60"):
     if arg == "nodrift":
         return paths.set_fields(nodrift.get_config(), data__store=paths.NODRIFT,
@@ -38,6 +46,13 @@ def get_config(arg="drift_k60"):
                               **dict(DT, model__context_length=60))
     if arg == "drift_k60":
         return paths.set_fields(config, init_from=f"{paths.RUNS}/nodrift", train__steps=3000)
+    if arg.startswith("drift_x"):
+        n = int(arg[len("drift_x"):])
+        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dtx_r{r}"
+                                                 for r in range(1, n + 1)]
+        return paths.set_fields(config, data__store=",".join(stores),
+                                init_from=explore_workdir(n - 1), data__action_labels="executed",
+                                data__upweight_fraction=0.1, data__upweight=3)
     if arg.startswith("drift_r"):
         name = arg[len("drift_r"):]
         expert = name.endswith("_expert")
@@ -47,4 +62,5 @@ def get_config(arg="drift_k60"):
                                                  for r in range(1, n + 1)]
         return paths.set_fields(config, data__store=",".join(stores),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
-    raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert]")
+    raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
+                     "drift_xN")

@@ -6,6 +6,7 @@ from configs.lighthouse import dt, paths, planner
 
 PLANNER_ROUNDS = 5
 DT_ROUNDS = 2
+EXPLORE_ROUNDS = 3
 EVAL_RUNS = 20
 EVAL_OUT = f"{paths.CLOSED}/eval"  # one evaluation directory: every row the same seeds
 DT_TARGET = 285.0  # the DriftModels' evaluation target (sessions 3-6: their best)
@@ -44,9 +45,15 @@ def dt_rows(n: int) -> list[str]:
     return out
 
 
+def explore_rows(n: int) -> list[str]:
+    return [f"DriftModel_x{r}=dt:{dt.explore_workdir(r)}#target={DT_TARGET:g}"
+            for r in range(1, n + 1)]
+
+
 def report():
-    """Every row of both lanes in one table (plays nothing new once the lanes are done)."""
-    return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS))
+    """Every row of the lanes in one table (plays nothing new once the lanes are done)."""
+    return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS)
+                      + explore_rows(EXPLORE_ROUNDS))
 
 
 def planner_lane():
@@ -87,5 +94,22 @@ def dt_lane():
                  config=f"configs/lighthouse/dt.py:drift_r{n}_expert",
                  workdir=dt.workdir(n, "expert")),
             evaluation(f"eval_dt_r{n}", rows(n)),
+        ]
+    return out
+
+
+def dt_explore_lane():
+    """The Online DT's rounds with exploration: from the offline DriftModel, the lane's latest
+    model drives with correlated steering noise at targets up to above the data's best; its
+    episodes join the data with their true returns (the best tenth counting three times), and
+    training continues from it."""
+    out = []
+    for n in range(1, EXPLORE_ROUNDS + 1):
+        out += [
+            dict(name=f"collect_dtx_r{n}", run="collect",
+                 config=f"configs/lighthouse/dagger_collect.py:dtx{n}"),
+            dict(name=f"drift_x{n}", run="train", config=f"configs/lighthouse/dt.py:drift_x{n}",
+                 workdir=dt.explore_workdir(n)),
+            evaluation(f"eval_dt_x{n}", explore_rows(n)),
         ]
     return out

@@ -1,0 +1,144 @@
+"""Checks done before an evaluation writes anything: the track exists, and each DT's and
+planner's checkpoint loads, holds finite parameters and fits its model. Each refusal is an
+EvaluationError saying what to do."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from jaxkart.evaluation.protocol import ControllerSpec, EvaluationError, Protocol
+
+
+def check_track(track: str) -> None:
+    """Refuses a track the game does not have, listing the valid ones (from the game's assets:
+    no game is started)."""
+    from jaxkart import env, game
+
+    try:
+        tracks = env.list_tracks()
+    except game.GameSetupError as e:
+        raise EvaluationError(str(e)) from None
+    if track not in tracks:
+        raise EvaluationError(f"unknown track {track!r}; valid tracks: {', '.join(tracks)}")
+
+
+def checkpoint_step(workdir: Path, which: str) -> int | None:
+    """The step of a workdir's newest "best" or "latest" checkpoint (None: none saved)."""
+    directory = workdir / ("best" if which == "best" else "checkpoints")
+    steps = [int(p.name) for p in directory.iterdir() if p.name.isdigit()] \
+        if directory.is_dir() else []
+    return max(steps) if steps else None
+
+
+def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a DT's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    hint = (f"to fix: train one (python train.py --config configs/full.py --workdir "
+            f"{spec.workdir}), point dt:<workdir> at a DT training workdir"
+            + (" or try @latest" if spec.which == "best" else ""))
+    if not Path(spec.workdir).is_dir():
+        raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
+                              f"{hint}")
+    try:
+        from jaxkart import checkpoints
+    except ImportError as e:
+        raise EvaluationError(f"controller {spec.name!r}: DT controllers need "
+                              f"jaxkart.checkpoints ({e})") from None
+    try:
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+    except checkpoints.CheckpointError as e:
+        raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
+                              ) from None
+    task = config.get("task", "dt")
+    if task != "dt":
+        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
+                              f"model, not a Decision Transformer; {hint}")
+    _check_finite(spec, variables, hint)
+    model_config = config.model
+    if int(model_config.max_timestep) < protocol.max_steps:
+        raise EvaluationError(
+            f"controller {spec.name!r}: the model's max_timestep {model_config.max_timestep} "
+            f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
+    try:
+        _check_model_runs(model_config, variables)
+    except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
+                              f"does not fit its model ({first}); {hint}") from None
+    return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
+                   checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
+
+
+def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a planner's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    del protocol  # the planner has no time limit of its own
+    hint = (f"to fix: train one (python train.py --config configs/planner.py --workdir "
+            f"{spec.workdir}), point planner:<workdir> at a planner training workdir"
+            + (" or try @latest" if spec.which == "best" else ""))
+    if not Path(spec.workdir).is_dir():
+        raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
+                              f"{hint}")
+    try:
+        from jaxkart import checkpoints, planner
+    except ImportError as e:
+        raise EvaluationError(f"controller {spec.name!r}: planner controllers need JAX "
+                              f"({e})") from None
+    try:
+        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
+    except checkpoints.CheckpointError as e:
+        raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
+                              ) from None
+    task = config.get("task", "dt")
+    if task != "planner":
+        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
+                              f"model, not an aim-point planner; {hint}")
+    _check_finite(spec, variables, hint)
+    model_config = config.model
+    try:
+        import jax
+
+        images = jax.numpy.zeros((1, *model_config.image_shape), jax.numpy.uint8)
+        jax.eval_shape(lambda v: planner.predict_aim(v, images, config=model_config),
+                       variables)
+    except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
+        raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
+                              f"does not fit its model ({first}); {hint}") from None
+    return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
+                   checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
+
+
+# The checks of each kind of controller that loads a checkpoint.
+CHECKS = {"dt": check_dt, "planner": check_planner}
+
+
+def check_controllers(specs: list[ControllerSpec], protocol: Protocol) -> list[ControllerSpec]:
+    """Every spec checked (DTs and planners completed with their image shape and step)."""
+    return [CHECKS[s.kind](s, protocol) if s.kind in CHECKS else s for s in specs]
+
+
+def _check_finite(spec: ControllerSpec, variables, hint: str) -> None:
+    """Refuses a checkpoint holding NaN or inf parameters (a run that diverged)."""
+    from jaxkart import checkpoints
+
+    bad, total = checkpoints.nonfinite_leaves(variables)
+    if bad:
+        raise EvaluationError(
+            f"controller {spec.name!r}: the {spec.which} checkpoint in {spec.workdir} holds "
+            f"non-finite parameters ({len(bad)} of {total} arrays, e.g. {bad[0]}): its training "
+            f"diverged; {hint}")
+
+
+def _check_model_runs(model_config, variables) -> None:
+    """Traces (does not compile) the model on a one-step batch with images, as the policy."""
+    import jax
+
+    from jaxkart import models
+
+    batch = models.dummy_batch(model_config, 1, 1)
+    batch.pop("image_embeddings", None)
+    batch["images"] = jax.numpy.zeros((1, 1, *model_config.image_shape), jax.numpy.uint8)
+    model = models.DecisionTransformer(model_config)
+    jax.eval_shape(lambda v: model.apply(v, batch, train=False), variables)

@@ -1,0 +1,225 @@
+"""The paper's evaluation protocol and the controllers it compares.
+
+Protocol (the paper's, Table 7): `runs` runs per controller on one track, run r uses seed
+base_seed + r (1234 + r) for every controller, a time limit of `max_steps` (850), the DT starts
+from `target_return` (500), lowered by each reward received. Steps are env steps to the finish
+(a run that does not finish counts max_steps; the finish rate says how many did).
+
+Start perturbation: with one kart the game is deterministic, so a deterministic controller
+would drive the same lap for every seed. When the kart can first move (the end of the ~50-step
+countdown), run r's seed draws 1-`perturb_max_steps` steps of uniform random steering with
+full acceleration, the same for every controller, before the controller takes over; they count
+in the run's steps. The game AI cannot be perturbed: pystk2 0.4.0 takes no action for an
+AI-controlled kart ("Expected 0 actions, got 1"), but its race already differs with the seed.
+The unperturbed lap (seed base_seed, no perturbation) of each controller is reported apart.
+
+Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
+"coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]" (R:
+that DT's own target return, instead of --target_return; for a sweep, one name per target; L:
+it drifts when its drift logit exceeds L, not 0), and aim-point planners
+"[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
+aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
+planners are rendered; the others run without graphics.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+UNPERTURBED = "unperturbed"  # the "run" of the unperturbed lap's record
+IMAGE_SHAPE = (96, 128, 3)
+BUILTIN_CONTROLLERS = {
+    "coach": "aim-point coach, drift off",
+    "coach_drift": "aim-point coach, drift on",
+    "ai": "the game's AI",
+}
+CONTROLLER_HELP = ("use coach, coach_drift, ai, "
+                   "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L] or "
+                   "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
+# Controllers loaded from a training workdir: kind -> the kind of the spec.
+WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
+DT_OPTIONS = ("target", "drift_threshold")  # "#key=value" after a dt: controller's workdir
+DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
+
+
+class EvaluationError(RuntimeError):
+    """Bad input to an evaluation (a clear, one-line reason); nothing was written."""
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller to evaluate. kind: "coach", "coach_drift", "ai", "dt" or "planner"."""
+
+    name: str  # shown in the tables; also its directory under runs/ (sanitised)
+    kind: str
+    workdir: str | None = None  # dt, planner: the training workdir
+    which: str = "best"  # dt, planner: "best" (lowest validation loss) or "latest" checkpoint
+    image_shape: tuple[int, int, int] = IMAGE_SHAPE  # rendered frame size (a model's own)
+    checkpoint_step: int | None = None  # dt, planner: the step of the checkpoint evaluated
+    drift: bool = True  # planner: the coach's heuristic may drift (planner_nodrift: never)
+    target_return: float | None = None  # dt: its own first return-to-go (None: the protocol's)
+    drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
+
+    @property
+    def render(self) -> bool:
+        """Whether its episodes need images (the DT and the planner drive from them)."""
+        return self.kind in ("dt", "planner")
+
+    @property
+    def env_controller(self) -> str:
+        return "ai" if self.kind == "ai" else "agent"
+
+    @property
+    def perturbable(self) -> bool:
+        """The game AI takes no actions from us, so its start cannot be perturbed."""
+        return self.kind != "ai"
+
+    @property
+    def dirname(self) -> str:
+        return safe_name(self.name)
+
+    def describe(self) -> dict:
+        """What identifies its runs (evaluation.json): a rerun under one name must match."""
+        out = {"kind": self.kind}
+        if self.kind in ("dt", "planner"):
+            out.update(workdir=self.workdir, which=self.which,
+                       checkpoint_step=self.checkpoint_step,
+                       image_shape=list(self.image_shape))
+        if self.kind == "planner":
+            out["drift"] = self.drift
+        if self.target_return is not None:
+            out["target_return"] = self.target_return
+        if self.drift_threshold is not None:
+            out["drift_threshold"] = self.drift_threshold
+        return out
+
+    def effective_target_return(self, protocol: Protocol) -> float:
+        return protocol.target_return if self.target_return is None else self.target_return
+
+
+def repo_relative(path) -> str:
+    """A workdir as results record it: relative to the current directory (the repository) when
+    it lies inside it, else absolute; so results do not name the machine they ran on."""
+    absolute = Path(path).absolute()
+    try:
+        return absolute.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return str(absolute)
+
+
+def safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "controller"
+
+
+def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
+    """"target=285#drift_threshold=-1" -> {"target": 285.0, "drift_threshold": -1.0}."""
+    values = {}
+    for option in options.split("#"):
+        key, _, value = option.partition("=")
+        try:
+            number = float(value) if key in DT_OPTIONS and key not in values else None
+        except ValueError:
+            number = None
+        if number is None or not np.isfinite(number):
+            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number> or "
+                                  f"drift_threshold=<a number>, each once, e.g. "
+                                  f"dt:runs/full#target=300#drift_threshold=-1")
+        values[key] = number
+    if prefix != "dt":
+        raise EvaluationError(f"controller {text!r}: #{'/#'.join(values)}= is for dt: "
+                              f"controllers only (a planner has no return to condition on)")
+    return values
+
+
+def parse_controller(text: str) -> ControllerSpec:
+    """"coach" | "coach_drift" | "ai" |
+    "[NAME=]<kind>:<workdir>[@best|@latest][#target=R][#drift_threshold=L]"
+    -> a spec, kind one of dt, planner, planner_nodrift (the # options: dt only).
+
+    The default name is "<kind>:<workdir's basename>" (plus "@latest" for the latest
+    checkpoint).
+    """
+    text = text.strip()
+    if text in BUILTIN_CONTROLLERS:
+        return ControllerSpec(name=text, kind=text)
+    match = re.fullmatch(rf"(?:([^=]*)=)?({'|'.join(WORKDIR_CONTROLLERS)}):(.*)", text)
+    if not match or not match.group(3):
+        raise EvaluationError(f"unknown controller {text!r}: {CONTROLLER_HELP}")
+    name, prefix, workdir = match.group(1) or "", match.group(2), match.group(3)
+    named = match.group(1) is not None
+    options = {}
+    if "#" in workdir:
+        workdir, option_text = workdir.split("#", 1)
+        options = _dt_options(text, option_text, prefix)
+    target_return = options.get("target")
+    drift_threshold = options.get("drift_threshold")
+    which = "best"
+    match = re.fullmatch(r"(.*)@(best|latest)", workdir)
+    if match:
+        workdir, which = match.group(1), match.group(2)
+    elif re.search(r"@\w+$", workdir):
+        raise EvaluationError(f"controller {text!r}: the checkpoint must be @best or @latest")
+    if not workdir:
+        raise EvaluationError(f"controller {text!r} names no workdir: {CONTROLLER_HELP}")
+    if not name:
+        name = (f"{prefix}:{Path(workdir).name or workdir}"
+                + ("@latest" if which == "latest" else ""))
+    if target_return is not None and not named:
+        name += f"#target={target_return:g}"
+    if drift_threshold is not None and not named:
+        name += f"#drift_threshold={drift_threshold:g}"
+    return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
+                          workdir=repo_relative(workdir), which=which,
+                          drift=prefix != "planner_nodrift", target_return=target_return,
+                          drift_threshold=drift_threshold)
+
+
+def parse_controllers(items) -> list[ControllerSpec]:
+    """A list of controller strings (or specs), or one comma-separated string -> specs."""
+    if isinstance(items, str):
+        items = [s for s in items.split(",") if s.strip()]
+    specs = [s if isinstance(s, ControllerSpec) else parse_controller(s) for s in items]
+    if not specs:
+        raise EvaluationError(f"no controllers given: {CONTROLLER_HELP}")
+    seen = {}
+    for spec in specs:
+        if spec.dirname in seen:
+            raise EvaluationError(
+                f"two controllers are both named {spec.name!r}"
+                + (f" (as {seen[spec.dirname]!r})" if seen[spec.dirname] != spec.name else "")
+                + "; name them: NAME=<kind>:<workdir>")
+        seen[spec.dirname] = spec.name
+    return specs
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Everything that makes two evaluations' runs comparable (a rerun must match it)."""
+
+    track: str = "lighthouse"
+    laps: int = 1
+    difficulty: int = 0  # race difficulty: the AI's level and every kart's top speed
+    max_steps: int = 850  # the time limit (reference evaluation: 850)
+    target_return: float = 500.0  # the DT's first return-to-go (reference: 500)
+    perturb: bool = True  # perturb each run's start (see the module docstring)
+    perturb_max_steps: int = 15  # perturbation: 1 to this many steps of random steering
+    base_seed: int = 1234  # run r uses seed base_seed + r
+
+    def to_dict(self) -> dict:
+        return {"format_version": FORMAT_VERSION, **asdict(self)}
+
+
+def perturbation(seed: int, max_steps: int = 15) -> np.ndarray:
+    """Run `seed`'s start perturbation: steer values float64 [n], n in [1, max_steps].
+
+    The same for every controller (it depends on the seed only).
+    """
+    rng = np.random.default_rng([seed, 0x5EED])
+    n = int(rng.integers(1, max_steps + 1))
+    return rng.uniform(-1.0, 1.0, n)
