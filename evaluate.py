@@ -32,6 +32,9 @@ _LAPS = flags.DEFINE_integer("laps", 1, "Laps per run.")
 _DIFFICULTY = flags.DEFINE_integer("difficulty", 0, "Race difficulty (AI level, top speed).")
 _WORKERS = flags.DEFINE_integer("workers", 0, "Worker processes, one game each (0: per core).")
 _VIDEO = flags.DEFINE_boolean("video", False, "Write run 0 of each controller as a video.")
+_SHARD = flags.DEFINE_string(
+    "shard", "0/1", "i/n: play only this machine's share of the runs, so n machines sharing "
+    "--out fill it together (the last one to finish writes the report).")
 _VIDEO_FORMAT = flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "Video format.")
 
 # GNU-style spellings of absl's --noflag.
@@ -48,12 +51,21 @@ def main(argv):
     from jaxkart import evaluate as evaluate_lib
 
     try:
+        index, sep, count = _SHARD.value.partition("/")
+        shard = (int(index), int(count)) if sep else None
+    except ValueError:
+        shard = None
+    if shard is None:
+        sys.exit(f"evaluate.py: error: --shard must be i/n (e.g. 0/2 and 1/2 on two machines), "
+                 f"not {_SHARD.value!r}")
+    try:
         evaluate_lib.evaluate(
             _CONTROLLERS.value, _OUT.value, runs=_RUNS.value, track=_TRACK.value,
             max_steps=_MAX_STEPS.value, target_return=_TARGET_RETURN.value,
             perturb=_PERTURB.value, perturb_max_steps=_PERTURB_MAX_STEPS.value,
             base_seed=_BASE_SEED.value, laps=_LAPS.value, difficulty=_DIFFICULTY.value,
-            workers=_WORKERS.value, video=_VIDEO_FORMAT.value if _VIDEO.value else None)
+            workers=_WORKERS.value, video=_VIDEO_FORMAT.value if _VIDEO.value else None,
+            shard=shard)
     except evaluate_lib.EvaluationError as e:
         sys.exit(f"evaluate.py: error: {e}")
 

@@ -60,13 +60,17 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
              max_steps: int = 850, target_return: float = 500.0, perturb: bool = True,
              perturb_max_steps: int = 15, base_seed: int = 1234, laps: int = 1,
              difficulty: int = 0, workers: int = 0, video: str | None = None,
-             quiet: bool = False) -> dict:
+             quiet: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
     """Evaluates `controllers` (strings as on the command line, or ControllerSpecs) on the
     protocol and writes the results to `out`; returns the summary (see `write_results`).
 
     Resumable: finished runs in `out` are kept and not rerun. Raises EvaluationError (nothing
     written) for an unknown controller or track, a bad checkpoint, or a different protocol.
     video: None, "mp4" or "gif" (run 0 of each controller).
+    shard (i, n): play only this machine's share of the runs (run k of controller c, the
+    unperturbed lap counting as run `runs`, belongs to shard (c * (runs + 1) + k) % n), so n
+    machines sharing `out` fill it together; whichever shard finds every run there writes
+    the report (a rerun without a shard plays nothing new and writes it too).
     """
     from tqdm import tqdm
 
@@ -85,6 +89,9 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
         raise EvaluationError(f"--workers must be 0 (one per core) or more, not {workers}")
     if int(base_seed) < 0:
         raise EvaluationError(f"--base_seed must be 0 or more, not {base_seed}")
+    index, count = shard
+    if not 0 <= int(index) < int(count):
+        raise EvaluationError(f"--shard must be i/n with 0 <= i < n, not {index}/{count}")
     if not math.isfinite(float(target_return)):
         raise EvaluationError(f"--target_return must be a finite number, not {target_return}")
     protocol = Protocol(track=track, laps=int(laps), difficulty=int(difficulty),
@@ -100,14 +107,26 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
     # --- everything checked: from here on the output directory is written ---------------------
     out.mkdir(parents=True, exist_ok=True)
     fileio.write_json(out / PROTOCOL_FILE, record)
-    removed = remove_partial_files(out)
+    # A shard removes only its own runs' partial files: other shards may be writing theirs.
+    removed = remove_partial_files(out) if count == 1 else []
     jobs = plan_jobs(out, specs, protocol, runs, video)
     total = len(specs) * (runs + (1 if protocol.perturb else 0))
+    if count > 1:
+        position = {spec.name: i for i, spec in enumerate(specs)}
+        jobs = [job for job in jobs if (position[job.controller.name] * (runs + 1)
+                                        + (runs if job.run is None else job.run)) % count == index]
+        total = sum(1 for c in range(len(specs))
+                    for k in range(runs + (1 if protocol.perturb else 0))
+                    if (c * (runs + 1) + k) % count == index)
+        for job in jobs:
+            for path in filter(None, (job.record_path, job.video_path)):
+                removed += fileio.remove_temporaries(Path(path).parent, stem=Path(path).stem)
     extra = sum(job.record_path is None for job in jobs)
     workers = int(workers) or os.cpu_count() or 1
     log = (lambda *a: None) if quiet else (lambda msg: print(msg, flush=True))
     log(f"evaluate: {len(specs)} controller(s) x {runs} runs"
-        + (" + the unperturbed lap" if protocol.perturb else "") + f" in {out}: "
+        + (" + the unperturbed lap" if protocol.perturb else "") + f" in {out}"
+        + (f" (shard {index}/{count}: {total} of them)" if count > 1 else "") + ": "
         f"{total - (len(jobs) - extra)} done, {len(jobs) - extra} to run"
         + (f" (+{extra} video replays)" if extra else "")
         + f" on up to {workers} worker(s)" + (f"; removed {len(removed)} partial files"
@@ -136,7 +155,13 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
         video_file = video_path(out, spec, video) if video else None
         if video_file is not None and video_file.exists():
             videos[spec.name] = str(video_file)
-    if any(r is None for r in records + unperturbed):
+    missing = sum(r is None for r in records + unperturbed)
+    if missing and count > 1:
+        log(f"evaluate: shard {index}/{count} is done; {missing} run(s) of the other shards are "
+            f"not in {out} yet: the last shard to finish writes the report (or rerun without "
+            f"--shard once they are)")
+        return {"shard": [index, count], "missing": missing}
+    if missing:
         raise EvaluationError(f"some runs are missing in {out}; rerun the same command")
     summary = write_results(out, records, unperturbed, protocol, runs,
                             controllers={s.name: s.describe() for s in specs}, videos=videos)

@@ -68,10 +68,16 @@ def save_figure(fig, path, **kwargs) -> None:
         fig.savefig(tmp, **kwargs)
 
 
-def remove_temporaries(directory: str | os.PathLike) -> list[Path]:
-    """Removes the temporary files this module leaves when a writer is killed; returns them."""
+def remove_temporaries(directory: str | os.PathLike, stem: str | None = None) -> list[Path]:
+    """Removes the temporary files this module leaves when a writer is killed; returns them.
+
+    stem: only those of `directory/<stem>.*` (not in subdirectories): another process writing
+    other files there may be alive. None: every one, in subdirectories too.
+    """
     removed = []
-    for tmp in Path(directory).rglob(".*.tmp*"):
+    found = (Path(directory).rglob(".*.tmp*") if stem is None
+             else Path(directory).glob(f".{stem}.*.tmp*"))
+    for tmp in found:
         if tmp.is_file():
             tmp.unlink(missing_ok=True)
             removed.append(tmp)

@@ -77,11 +77,18 @@ class XvfbDisplay:
                 "(or pass render=False)")
         # -displayfd lets Xvfb pick a free display number and tell us when it is ready.
         read_fd, write_fd = os.pipe()
+        command = [xvfb, "-displayfd", str(write_fd), "-screen", "0",
+                   f"{self.width}x{self.height}x24", "-nolisten", "tcp", "-noreset"]
+        # Xvfb dies with this process, even by kill -9 (PR_SET_PDEATHSIG). util-linux's setpriv
+        # sets it after the exec, so no Python runs in the child: a preexec_fn would force a
+        # plain fork, unsafe beside JAX's threads (a learner's worker starts its game there).
+        setpriv = shutil.which("setpriv")
+        extra = {} if setpriv else {"preexec_fn": _die_with_parent}
+        if setpriv:
+            command = [setpriv, "--pdeathsig", "TERM", *command]
         self.process = subprocess.Popen(
-            [xvfb, "-displayfd", str(write_fd), "-screen", "0",
-             f"{self.width}x{self.height}x24", "-nolisten", "tcp", "-noreset"],
-            pass_fds=(write_fd,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            start_new_session=True, preexec_fn=_die_with_parent)
+            command, pass_fds=(write_fd,), stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL, start_new_session=True, **extra)
         os.close(write_fd)
         deadline = time.monotonic() + 20
         buf = b""

@@ -421,3 +421,35 @@ def test_drift_share_counts_the_executed_drift_steps(tmp_path):
     assert (table["coach_drift"][-1], table["ai"][-1], table["old"][-1]) == ("0.099", "-", "-")
     with open(tmp_path / "runs.csv") as f:
         assert [r["drift_steps"] for r in csv.DictReader(f)][:3] == ["60", "0", "118"]
+
+
+@pytest.mark.game
+def test_two_shards_in_parallel_fill_one_evaluation(tmp_path):
+    """--shard 0/2 and 1/2, side by side in one directory, play each run once and end with the
+    report an unsharded evaluation writes (the same runs, the same results.md)."""
+    common = ["--controllers", "coach,coach_drift", "--runs", "2", "--max_steps", "70",
+              "--workers", "1"]
+    assert evaluate_py(*common, "--out", tmp_path / "whole").returncode == 0
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("XLA_FLAGS", None)
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *common, "--out",
+                               str(tmp_path / "shared"), f"--shard={i}/2"], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-500:] for o in outs]
+    # 2 controllers x (2 runs + the unperturbed lap): 3 runs per shard.
+    assert all("of them): 0 done, 3 to run" in o[0] for o in outs), [o[0] for o in outs]
+    timing = {"wall_s", "steps_per_s", "actor_s", "env_s"}
+    for controller in ("coach", "coach_drift"):
+        for name in ("run_0000", "run_0001", UNPERTURBED):
+            a, b = (json.loads((tmp_path / d / "runs" / controller / f"{name}.json").read_text())
+                    for d in ("whole", "shared"))
+            assert {k: v for k, v in a.items() if k not in timing} == {
+                k: v for k, v in b.items() if k not in timing}
+    whole = (tmp_path / "whole" / "results.md").read_text()
+    assert (tmp_path / "shared" / "results.md").read_text() == whole
+    # A bad shard is one line and writes nothing.
+    bad = evaluate_py(*common, "--out", tmp_path / "bad", "--shard=3/2")
+    assert bad.returncode != 0 and "--shard must be i/n" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
