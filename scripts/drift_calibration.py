@@ -8,21 +8,19 @@ over every step of its validation episodes, in tiled windows of its context leng
 per kind of episode (coach with drift on / off): the share of steps the coach drifted, the share
 the DT's drift logit exceeds each threshold, and precision / recall against the coach. The
 executed drift is logit > 0; a threshold below 0 drifts more often. `match` is the threshold
-at which the DT drifts as often as the coach on the drift-on episodes.
+at which the DT drifts as often as the coach on the drift-on episodes. It imports the installed
+jaxkart (scripts/setup.sh installs it: pip install -e .).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from jaxkart import checkpoints, fileio, input_pipeline, models  # noqa: E402
+from jaxkart import checkpoints, fileio, input_pipeline, models
 
 THRESHOLDS = (-3.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5)
 

@@ -4,19 +4,17 @@
         --controllers coach,coach_drift,ai,DriftModel_k60_e2e_drifton --out key.png
 
 Same bars as evaluate.py's median_steps.png (median, min/max whiskers, dashed coach and AI
-lines), in the order given, for a figure that reads at a glance.
+lines), in the order given, for a figure that reads at a glance. It imports the installed jaxkart
+(scripts/setup.sh installs it: pip install -e .).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from jaxkart import evaluate  # noqa: E402
+from jaxkart import evaluate
 
 
 def main(argv=None) -> int:

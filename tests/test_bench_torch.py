@@ -1,4 +1,4 @@
-"""Tests of jaxkart.bench_torch, the PyTorch reference of the train-step benchmark.
+"""Tests of jaxkart.bench.torch_reference, the PyTorch reference of the train-step benchmark.
 
 torch and transformers (the `torch` extra) must be installed: CI installs it, so a missing one
 fails every test here with the reason, never a silent skip.
@@ -13,9 +13,10 @@ import jax
 import pytest
 
 from configs import default, full
-from jaxkart import bench_torch, models
+from jaxkart import models
+from jaxkart.bench import torch_reference
 
-_MISSING = bench_torch.available()
+_MISSING = torch_reference.available()
 
 # Paper sizes: HF's GPT-2 wte (1 x 128) + wpe (6144 x 128), predict_state (128 -> 384) and
 # predict_return (128 -> 1), which jaxkart's Flax DT does not have.
@@ -42,7 +43,7 @@ def flax_param_count(frozen: bool, size: str = "paper") -> int:
 
 @pytest.mark.parametrize("frozen", [True, False], ids=["frozen", "trained"])
 def test_tiny_run_returns_a_complete_result(frozen):
-    result = bench_torch.bench_torch_train(frozen, batch=1, time=8, repeats=2, warmup=1,
+    result = torch_reference.bench_torch_train(frozen, batch=1, time=8, repeats=2, warmup=1,
                                            threads=1)
     expected_keys = {"framework", "torch_version", "transformers_version", "encoder", "batch",
                      "time", "threads", "step_s_median", "step_s_all", "timesteps_per_s",
@@ -61,13 +62,13 @@ def test_tiny_run_returns_a_complete_result(frozen):
 
 @pytest.mark.parametrize("frozen", [True, False], ids=["frozen", "trained"])
 def test_param_count_is_jaxkarts_plus_hf_extras(frozen):
-    model = bench_torch.TorchDT(frozen)
-    torch_count = bench_torch.trainable_params(model)
-    assert bench_torch.hf_extra_params() == HF_EXTRA_PARAMS == 836_225
+    model = torch_reference.TorchDT(frozen)
+    torch_count = torch_reference.trainable_params(model)
+    assert torch_reference.hf_extra_params() == HF_EXTRA_PARAMS == 836_225
     assert torch_count - flax_param_count(frozen) == HF_EXTRA_PARAMS
     # ... and the extras are exactly those four modules.
     dt = model.dt
-    extras = sum(bench_torch.trainable_params(m) for m in
+    extras = sum(torch_reference.trainable_params(m) for m in
                  (dt.encoder.wte, dt.encoder.wpe, dt.predict_state, dt.predict_return))
     assert extras == HF_EXTRA_PARAMS
     assert (model.encoder is None) == frozen
@@ -75,33 +76,33 @@ def test_param_count_is_jaxkarts_plus_hf_extras(frozen):
 
 @pytest.mark.parametrize("frozen", [True, False], ids=["frozen", "trained"])
 def test_tiny_size_matches_jaxkarts_tiny_model(frozen):
-    model = bench_torch.TorchDT(frozen, size="tiny")
+    model = torch_reference.TorchDT(frozen, size="tiny")
     hidden, state_dim = 32, 3 * 16
     extra = hidden + 6144 * hidden + (hidden * state_dim + state_dim) + (hidden + 1)
-    assert bench_torch.hf_extra_params("tiny") == extra
-    assert bench_torch.trainable_params(model) - flax_param_count(frozen, "tiny") == extra
-    result = bench_torch.bench_torch_train(frozen, batch=1, time=4, repeats=1, warmup=0,
+    assert torch_reference.hf_extra_params("tiny") == extra
+    assert torch_reference.trainable_params(model) - flax_param_count(frozen, "tiny") == extra
+    result = torch_reference.bench_torch_train(frozen, batch=1, time=4, repeats=1, warmup=0,
                                            threads=1, size="tiny")
     assert result["size"] == "tiny" and math.isfinite(result["loss"])
 
 
 @pytest.mark.parametrize("frozen", [True, False], ids=["frozen", "trained"])
 def test_train_step_decreases_the_loss_on_a_fixed_batch(frozen):
-    bench_torch.torch.set_num_threads(1)
-    model, _, step = bench_torch.make_trainer(frozen, seed=0)
+    torch_reference.torch.set_num_threads(1)
+    model, _, step = torch_reference.make_trainer(frozen, seed=0)
     assert model.training  # dropout and batch statistics on, as in real training
-    batch = bench_torch.random_batch(frozen, batch=1, time=8, seed=0)
+    batch = torch_reference.random_batch(frozen, batch=1, time=8, seed=0)
     before = None if frozen else model.encoder.stem[0].weight.detach().clone()
     losses = [step(batch) for _ in range(20)]
     assert all(math.isfinite(loss) for loss in losses)
     first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
     assert last < 0.85 * first, losses
     if not frozen:  # the CNN trains end to end
-        assert not bench_torch.torch.equal(before, model.encoder.stem[0].weight)
+        assert not torch_reference.torch.equal(before, model.encoder.stem[0].weight)
 
 
 def test_cli_prints_json(capsys):
-    bench_torch.main(["--frozen", "--batch", "1", "--time", "4", "--repeats", "1", "--warmup",
+    torch_reference.main(["--frozen", "--batch", "1", "--time", "4", "--repeats", "1", "--warmup",
                       "0", "--threads", "1"])
     result = json.loads(capsys.readouterr().out)
     assert result["encoder"] == "frozen (cached embeddings)" and result["time"] == 4

@@ -15,7 +15,8 @@ from jaxkart import collect, experiment, training
 
 ROOT = Path(__file__).parent.parent
 EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_dagger.py",
-               "configs/lighthouse/dt_online.py"]
+               "configs/lighthouse/dt_online.py", "configs/lighthouse/dt_explore.py",
+               "configs/lighthouse/paper.py"]
 
 
 def load_config(spec: str):

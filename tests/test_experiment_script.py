@@ -1,68 +1,107 @@
-"""scripts/paper_experiment.sh: its stage list, and a dry run (JAXKART_PY=echo) of every stage."""
+"""The paper's experiment (configs/lighthouse/paper.py; scripts/paper_experiment.sh runs it): its
+dry run is the commands the shell script ran, every override names a config field, and the
+results script's dry run touches nothing."""
 
 from __future__ import annotations
 
 import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
+from jaxkart import experiment
+
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "scripts" / "paper_experiment.sh"
+PAPER = ROOT / "configs" / "lighthouse" / "paper.py"
+COMMANDS = Path(__file__).with_name("paper_experiment_commands.txt")
+CLEAN_ENV = {k: v for k, v in os.environ.items() if not k.startswith("JAXKART_")}
 
 
-def _run(*stages, **env):
-    return subprocess.run(["bash", str(SCRIPT), *stages], cwd=ROOT, capture_output=True,
-                          text=True, env={**os.environ, "JAXKART_PY": "echo", **env}, check=False)
+def _dry_run(*args, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jaxkart.experiment", str(PAPER), "--dry_run",
+                           *args], cwd=ROOT, capture_output=True, text=True, check=False,
+                          env={**CLEAN_ENV, **env})
 
 
-def _all_stages(text: str) -> list[str]:
-    return re.search(r"ALL_STAGES=\(([^)]*)\)", text).group(1).split()
+def _stages(monkeypatch, **env) -> dict[str, dict]:
+    for name in [k for k in os.environ if k.startswith("JAXKART_")]:
+        monkeypatch.delenv(name)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    return {s["name"]: s for s in experiment.load_stages(PAPER)}
 
 
-def test_every_stage_function_is_listed_once_and_documented():
-    text = SCRIPT.read_text()
-    defined = re.findall(r"^stage_(\w+)\(\)", text, re.M)
-    listed = _all_stages(text)
-    assert sorted(defined) == sorted(listed)
-    assert len(listed) == len(set(listed))
-    header = " ".join(line.lstrip("# ") for line in text.split("# Sizes")[0].splitlines()
-                      if line.startswith("# "))
-    documented = header.split("Stages:")[1].replace(".", " ").split()
-    assert documented == listed
+def _load_config(spec: str):
+    path, _, arg = spec.partition(":")
+    namespace = {}
+    exec(compile((ROOT / path).read_text(), path, "exec"), namespace)  # noqa: S102
+    return namespace["get_config"](arg) if arg else namespace["get_config"]()
 
 
-def test_dry_run_prints_every_command_and_eval_uses_only_trained_workdirs():
-    stages = _all_stages(SCRIPT.read_text())
-    results = ROOT / "results"
-    before = {p: p.stat().st_mtime_ns for p in results.rglob("*")} if results.exists() else {}
-    proc = _run(*stages, JAXKART_PAPER_RUNS="R")
+def test_dry_run_is_the_shell_scripts_commands():
+    proc = _dry_run()
     assert proc.returncode == 0, proc.stderr
-    # nothing ran: the results stage printed its copies instead of making them
-    after = {p: p.stat().st_mtime_ns for p in results.rglob("*")} if results.exists() else {}
-    assert after == before
-    assert "cp R/eval/results.md" in proc.stdout
-    lines = proc.stdout.splitlines()
-    assert [line[3:] for line in lines if line.startswith("== ")] == stages
-    trained = set(re.findall(r"--workdir (\S+)", proc.stdout))
-    assert {"R/drift_k60_top10", "R/drift_k60_mix", "R/drift_k60_e2e"} <= trained
-    evaluation = next(line for line in lines if line.startswith("evaluate.py"))
-    used = set(re.findall(r"(?:dt|planner):(R/[\w]+)", evaluation))
+    expected = [line for line in COMMANDS.read_text().splitlines() if not line.startswith("#")]
+    assert proc.stdout.splitlines() == expected
+
+
+def test_sizes_and_workdirs_come_from_the_environment(monkeypatch):
+    stages = _stages(monkeypatch, JAXKART_PAPER_RUNS="R", JAXKART_AE_STEPS="1000")
+    assert stages["ae_gray"]["workdir"] == "R/ae_gray"
+    assert "--config.train.steps=1000" in stages["ae_gray"]["args"]
+    assert "--config.embedding_cache=R/embeddings" in stages["drift"]["args"]
+
+
+def test_stages_say_what_they_claim(monkeypatch):
+    stages = _stages(monkeypatch, JAXKART_PAPER_RUNS="R")
+    trained = {s["workdir"] for s in stages.values() if s["run"] == "train"}
+    evaluation = " ".join(experiment.command(stages["eval"]))
+    used = set(re.findall(r"(?:dt|planner):(R/\w+)", evaluation))
     assert used and used <= trained, used - trained
-    # the stages say what they claim: top10 keeps the best 10 %, the mix upweights the best
-    # 25 % 4x, the end-to-end run unfreezes the encoder (a later flag overrides an earlier one)
-    top10 = next(line for line in lines if "--workdir R/drift_k60_top10 " in line)
-    assert top10.endswith("--config.data.top_fraction=0.1")
-    mix = next(line for line in lines if "--workdir R/drift_k60_mix " in line)
-    assert mix.endswith("--config.data.upweight_fraction=0.25 --config.data.upweight=4")
-    e2e = next(line for line in lines if "--workdir R/drift_k60_e2e " in line)
+    line = {name: " ".join(experiment.command(s)) for name, s in stages.items()}
+    # top10 keeps the best 10 %, the mix upweights the best 25 % 4x, the end-to-end run
+    # unfreezes the encoder (a later flag overrides an earlier one) from drift_k60's best
+    assert line["drift_k60_top10"].endswith("--config.data.top_fraction=0.1")
+    assert line["drift_k60_mix"].endswith(
+        "--config.data.upweight_fraction=0.25 --config.data.upweight=4")
+    e2e = line["drift_k60_e2e"]
     assert e2e.rindex("frozen_encoder=False") > e2e.rindex("frozen_encoder=True")
     assert "--config.init_from=R/drift_k60 " in e2e
 
 
-def test_unknown_stage_is_refused_before_anything_runs():
-    proc = _run("drift", "no_such_stage")
-    assert proc.returncode == 2
-    assert proc.stdout == ""
-    assert proc.stderr.count("\n") == 1
-    assert "unknown stage 'no_such_stage'" in proc.stderr
+def test_every_override_names_a_field_of_its_config(monkeypatch):
+    for name, stage in _stages(monkeypatch).items():
+        if stage["run"] != "train":
+            continue
+        config = _load_config(stage["config"])
+        for flag in stage["args"]:
+            node = config
+            for key in flag.removeprefix("--config.").split("=")[0].split("."):
+                assert key in node, f"{name}: {flag}"
+                node = node[key]
+
+
+def test_wrapper_runs_the_experiment_and_refuses_unknown_stages():
+    wrapper = ROOT / "scripts" / "paper_experiment.sh"
+    proc = subprocess.run(["bash", str(wrapper), "--dry_run", "drift", "no_such_stage"],
+                          capture_output=True, text=True, env=CLEAN_ENV, check=False)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and "no_such_stage" in proc.stderr
+    proc = subprocess.run(["bash", str(wrapper), "--dry_run", "drift"], capture_output=True,
+                          text=True, env=CLEAN_ENV, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("python train.py --config configs/drift.py --workdir "
+                                  "runs/paper/drift ")
+
+
+def test_results_dry_run_touches_nothing():
+    results = ROOT / "results"
+    before = {p: p.stat().st_mtime_ns for p in results.rglob("*")}
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "paper_results.sh")],
+                          capture_output=True, text=True, check=False,
+                          env={**CLEAN_ENV, "JAXKART_PY": "echo", "JAXKART_PAPER_RUNS": "R"})
+    assert proc.returncode == 0, proc.stderr
+    assert {p: p.stat().st_mtime_ns for p in results.rglob("*")} == before
+    assert "cp R/eval/results.md" in proc.stdout
+    assert "scripts/plot_controllers.py R/eval/summary.json" in proc.stdout

@@ -10,7 +10,7 @@ data of round 0), from a random start perturbation of up to 15 steps.
 (beta 0) at several target returns around and above the evaluation's 285 (exploration by the
 return asked for, and by the start perturbation); the coach still labels every step.
 "dtxN": round N of the exploring lane (the Online DT's stochastic rollouts): the model of round
-N-1 of that lane (round 0: the offline DriftModel) drives alone at targets up to above the best
+N-1 of that lane (round 0: the offline DriftModel; then drift_x{N-1}_steer) drives alone at targets up to above the best
 return in the data, with correlated steering noise (actors.ExplorationActor, max sigma
 EXPLORE_NOISE) and a start perturbation; twice as many episodes as "dtN".
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 + 1000 N + i; evaluations:

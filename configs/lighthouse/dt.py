@@ -12,10 +12,14 @@ planner's (frozen, its embeddings cached once for all runs).
 on the coach's data and the DT's own episodes of rounds 1..N, with their true rewards and
 returns-to-go. "drift_rN_expert": the same, but on the DT's episodes the targets are the
 coach's labels (DAgger's way); the context keeps the executed actions.
-"drift_xN": the exploring lane's round N: 800 more steps from that lane's round N-1 (round 0:
-drift_k60) on the coach's data and the lane's explored episodes (dagger_collect.py:dtxN) with
-their true returns; the best tenth of the training episodes by return counts three times
-(the Online DT's buffer keeps the best trajectories).
+"drift_xN_steer": the exploring lane's round N: 800 more steps from that lane's round N-1
+(round 0: drift_k60) on the coach's data and the lane's explored episodes
+(dagger_collect.py:dtxN) with their true returns-to-go, the steer target the coach's label
+(DAgger's recovery), the drift the executed one; the best tenth of the training episodes by
+return counts three times (the Online DT's buffer keeps the best trajectories).
+"drift_xN": the same with the executed (noisy) actions as targets (measured once, round 1).
+"drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
+return (self-imitation of the fastest laps, returns-to-go kept).
 """
 
 from configs import drift, nodrift
@@ -34,8 +38,11 @@ def workdir(round_: int, labels: str = "executed") -> str:
     return f"{paths.CLOSED}/drift_r{round_}" + ("_expert" if labels != "executed" else "")
 
 
-def explore_workdir(round_: int) -> str:
-    return f"{paths.RUNS}/drift_k60" if round_ == 0 else f"{paths.CLOSED}/drift_x{round_}"
+def explore_workdir(round_: int, labels: str = "expert_steer") -> str:
+    """The exploring lane's model of a round (0: the offline DriftModel)."""
+    if round_ == 0:
+        return f"{paths.RUNS}/drift_k60"
+    return f"{paths.CLOSED}/drift_x{round_}" + ("" if labels == "executed" else "_steer")
 
 
 def get_config(arg="drift_k60"):
@@ -47,12 +54,17 @@ def get_config(arg="drift_k60"):
     if arg == "drift_k60":
         return paths.set_fields(config, init_from=f"{paths.RUNS}/nodrift", train__steps=3000)
     if arg.startswith("drift_x"):
-        n = int(arg[len("drift_x"):])
+        name = arg[len("drift_x"):]
+        labels = "expert_steer" if name.endswith("_steer") else "executed"
+        n = int(name.removesuffix("_steer"))
         stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dtx_r{r}"
                                                  for r in range(1, n + 1)]
         return paths.set_fields(config, data__store=",".join(stores),
-                                init_from=explore_workdir(n - 1), data__action_labels="executed",
-                                data__upweight_fraction=0.1, data__upweight=3)
+                                init_from=explore_workdir(n - 1, labels),
+                                data__action_labels=labels, data__upweight_fraction=0.1,
+                                data__upweight=3)
+    if arg == "drift_top25":
+        return paths.set_fields(config, init_from=explore_workdir(0), data__top_fraction=0.25)
     if arg.startswith("drift_r"):
         name = arg[len("drift_r"):]
         expert = name.endswith("_expert")
@@ -63,4 +75,4 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=",".join(stores),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
-                     "drift_xN")
+                     "drift_xN[_steer], drift_top25")

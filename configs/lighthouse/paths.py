@@ -2,7 +2,7 @@
 
 PAPER = "data/lighthouse_paper"  # configs/collect_paper.py: 150 coach episodes, drift on/off
 NODRIFT = "data/lighthouse_nodrift"  # configs/collect_nodrift.py: 150 no-drift episodes
-RUNS = "runs/paper"  # the base models (the same workdirs as scripts/paper_experiment.sh)
+RUNS = "runs/paper"  # the base models (the same workdirs as configs/lighthouse/paper.py)
 CLOSED = "runs/closed_loop"  # the closed-loop rounds' models and their evaluation
 DAGGER_DATA = "data/closed_loop"  # the closed-loop rounds' episodes, one store per round
 

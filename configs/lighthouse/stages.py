@@ -46,8 +46,10 @@ def dt_rows(n: int) -> list[str]:
 
 
 def explore_rows(n: int) -> list[str]:
-    return [f"DriftModel_x{r}=dt:{dt.explore_workdir(r)}#target={DT_TARGET:g}"
-            for r in range(1, n + 1)]
+    out = [f"DriftModel_x1_exec=dt:{dt.explore_workdir(1, 'executed')}#target={DT_TARGET:g}",
+           f"DriftModel_top25=dt:{paths.CLOSED}/drift_top25#target={DT_TARGET:g}"]
+    return out + [f"DriftModel_x{r}=dt:{dt.explore_workdir(r)}#target={DT_TARGET:g}"
+                  for r in range(1, n + 1)]
 
 
 def report():
@@ -101,15 +103,22 @@ def dt_lane():
 def dt_explore_lane():
     """The Online DT's rounds with exploration: from the offline DriftModel, the lane's latest
     model drives with correlated steering noise at targets up to above the data's best; its
-    episodes join the data with their true returns (the best tenth counting three times), and
-    training continues from it."""
+    episodes join the data with their true returns-to-go and the coach's steer as the target
+    (the best tenth by return counting three times), and training continues from it. Beside
+    round 1: the same data with the executed actions as targets, and self-imitation of the
+    coach's fastest quarter."""
     out = []
     for n in range(1, EXPLORE_ROUNDS + 1):
-        out += [
-            dict(name=f"collect_dtx_r{n}", run="collect",
-                 config=f"configs/lighthouse/dagger_collect.py:dtx{n}"),
-            dict(name=f"drift_x{n}", run="train", config=f"configs/lighthouse/dt.py:drift_x{n}",
-                 workdir=dt.explore_workdir(n)),
-            evaluation(f"eval_dt_x{n}", explore_rows(n)),
-        ]
+        out.append(dict(name=f"collect_dtx_r{n}", run="collect",
+                        config=f"configs/lighthouse/dagger_collect.py:dtx{n}"))
+        if n == 1:
+            out += [dict(name="drift_x1", run="train", config="configs/lighthouse/dt.py:drift_x1",
+                         workdir=dt.explore_workdir(1, "executed")),
+                    dict(name="drift_top25", run="train",
+                         config="configs/lighthouse/dt.py:drift_top25",
+                         workdir=f"{paths.CLOSED}/drift_top25")]
+        out += [dict(name=f"drift_x{n}_steer", run="train",
+                     config=f"configs/lighthouse/dt.py:drift_x{n}_steer",
+                     workdir=dt.explore_workdir(n)),
+                evaluation(f"eval_dt_x{n}", explore_rows(n))]
     return out

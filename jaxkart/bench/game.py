@@ -1,9 +1,11 @@
 """Game measurements over whole laps: steps per lap of each controller, and frames per second.
 
-    python -m jaxkart.bench_game laps --seeds 0 1 2 3 4        # steps per lap, no rendering
-    python -m jaxkart.bench_game speed                          # fps rendered / collector / none
+    python -m jaxkart.bench.game laps --seeds 0 1 2 3 4        # steps per lap, no rendering
+    python -m jaxkart.bench.game speed                          # fps rendered / collector / none
+    python -m jaxkart.bench.game speed --workers 2 --max-steps 1500
 
-Each measurement runs in its own process (one game per process).
+Each measurement runs in its own process (one game per process). `speed` is also the bench's
+game part (`python -m jaxkart.bench --parts game`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from jaxkart.bench.settings import Settings
 
 
 def drive_lap(controller: str, seed: int, render: bool, track: str = "lighthouse",
@@ -48,7 +52,7 @@ def drive_lap(controller: str, seed: int, render: bool, track: str = "lighthouse
 
 
 def _in_subprocess(**kwargs) -> dict:
-    code = ("import json, sys; from jaxkart.bench_game import drive_lap; "
+    code = ("import json, sys; from jaxkart.bench.game import drive_lap; "
             "print('RESULT ' + json.dumps(drive_lap(**json.loads(sys.argv[1]))))")
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True,
                           text=True, check=False)
@@ -58,12 +62,13 @@ def _in_subprocess(**kwargs) -> dict:
     return json.loads(lines[-1][7:])
 
 
-def lap_table(seeds, controllers=("coach", "coach_drift", "ai"), difficulty: int = 0) -> dict:
+def lap_table(seeds, controllers=("coach", "coach_drift", "ai"), difficulty: int = 0,
+              max_steps: int = 1500) -> dict:
     """Median steps per lap of lighthouse for each controller over `seeds`, no rendering."""
     table = {}
     for controller in controllers:
         runs = [_in_subprocess(controller=controller, seed=s, render=False,
-                               difficulty=difficulty) for s in seeds]
+                               difficulty=difficulty, max_steps=max_steps) for s in seeds]
         steps = [r["steps"] for r in runs]
         table[controller] = {"median_steps": statistics.median(steps), "steps": steps,
                              "finished": sum(r["finished"] for r in runs), "runs": len(runs)}
@@ -105,19 +110,28 @@ def speed(laps_seed: int = 0, workers: int = 2, max_steps: int = 1500) -> dict:
     }
 
 
+def part_game(s: Settings) -> dict:
+    return speed(workers=s.collector_workers, max_steps=s.game_max_steps)
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m jaxkart.bench.game",
+                                     description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     laps = sub.add_parser("laps")
     laps.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     laps.add_argument("--difficulty", type=int, default=0)
     sp = sub.add_parser("speed")
-    sp.add_argument("--workers", type=int, default=2)
+    sp.add_argument("--workers", type=int, default=2, help="the parallel collector's workers")
+    sp.add_argument("--seed", type=int, default=0, help="of the rendered and unrendered laps")
+    for p in (laps, sp):
+        p.add_argument("--max-steps", type=int, default=1500,
+                       help="step limit of an episode (a lap of lighthouse is ~600)")
     args = parser.parse_args(argv)
     if args.what == "laps":
-        result = lap_table(args.seeds, difficulty=args.difficulty)
+        result = lap_table(args.seeds, difficulty=args.difficulty, max_steps=args.max_steps)
     else:
-        result = speed(workers=args.workers)
+        result = speed(args.seed, workers=args.workers, max_steps=args.max_steps)
     print(json.dumps(result, indent=1))
 
 

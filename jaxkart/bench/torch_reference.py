@@ -1,7 +1,9 @@
 """The PyTorch reference for the train-step throughput benchmark: TransformerKart as published.
 
-    python -m jaxkart.bench_torch --batch 1 --time 600 --repeats 5            # encoder trained
-    python -m jaxkart.bench_torch --frozen --batch 1 --time 600 --repeats 5   # cached embeddings
+    python -m jaxkart.bench.torch_reference --batch 1 --time 600 --repeats 5           # trained
+    python -m jaxkart.bench.torch_reference --frozen --batch 1 --time 600 --repeats 5  # frozen
+
+The bench's torch part (`python -m jaxkart.bench --parts train,torch`) runs it beside jaxkart's.
 
 The model is the reference system (docs: reference-system.md, "Model") at the paper's sizes, in
 PyTorch with Hugging Face's `DecisionTransformerModel`, trained the way its code trains it:
@@ -19,8 +21,8 @@ PyTorch with Hugging Face's `DecisionTransformerModel`, trained the way its code
 With `frozen` the input is precomputed image embeddings [B, T, 128] and no CNN runs. `size`
 "tiny" shrinks every width as configs/default.py's tiny_model does (for quick checks).
 Returns-to-go are fed unscaled, as in the reference. Every train step runs on one batch of
-fixed random inputs, drawn like `scripts/bench_train.py`'s (the JAX side), in `model.train()`
-(dropout and batch statistics on), as in real training.
+fixed random inputs, drawn like the bench's train part's (`jaxkart.bench.train.random_batch`),
+in `model.train()` (dropout and batch statistics on), as in real training.
 
 Trainable parameters differ from jaxkart's Flax DT by design, by exactly `hf_extra_params()`
 (836,225 at the paper's sizes): HF's GPT-2 keeps a token embedding `wte` (vocab_size 1, unused)
@@ -65,7 +67,7 @@ SIZES = {
         "encoder_channels": (16, 32, 64, 128), "image_embed_dim": 128, "feature_dim": 128,
         "dt": {"hidden_size": 128, "n_layer": 3, "n_head": 1, "n_inner": 512},
     },
-    # configs/default.py: tiny_model (bench.py --short), same structure.
+    # configs/default.py: tiny_model (python -m jaxkart.bench --short), same structure.
     "tiny": {
         "encoder_channels": (4, 8, 8, 8), "image_embed_dim": 16, "feature_dim": 16,
         "dt": {"hidden_size": 32, "n_layer": 1, "n_head": 1, "n_inner": 64},
@@ -227,7 +229,7 @@ def loss_fn(outputs: Mapping[str, torch.Tensor], actions: torch.Tensor) -> torch
 
 def random_batch(frozen: bool, batch: int, time: int, seed: int = 0,
                  size: str = "paper") -> dict[str, torch.Tensor]:
-    """Fixed random inputs [batch, time], drawn as scripts/bench_train.py draws them.
+    """Fixed random inputs [batch, time], drawn as jaxkart.bench.train.random_batch draws them.
 
     Velocities ~ N(0, 10), rotations ~ N(0, 1), actions ~ U(0, 1), returns-to-go
     linspace(300, 0) (unscaled), timesteps arange(time), every step real; uint8 images, or
@@ -326,8 +328,19 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
             "params": trainable_params(model), "loss": loss}
 
 
+def part_torch(s) -> dict:
+    """The bench's torch part: {mode: bench_torch_train's result} for each of `s.modes`."""
+    reason = available()
+    if reason is not None:
+        raise RuntimeError(reason)
+    return {mode: bench_torch_train(frozen=(mode == "frozen"), batch=s.batch, time=s.time,
+                                    repeats=s.repeats, warmup=s.warmup, size=s.model)
+            for mode in s.modes}
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m jaxkart.bench.torch_reference",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--frozen", action="store_true", help="cached image embeddings, no CNN")
     parser.add_argument("--batch", type=int, default=1, help="episodes per step")
     parser.add_argument("--time", type=int, default=600, help="steps per episode (context)")
