@@ -28,7 +28,9 @@ def tiny_model(model: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 def get_config(arg=None):
     del arg  # the default is already tiny
     config = ml_collections.ConfigDict()
-    config.task = "dt"  # "dt" (Decision Transformer) or "autoencoder" (encoder pretraining)
+    config.task = "dt"  # jaxkart.tasks: "dt" (Decision Transformer; behaviour cloning is a DT
+    # with model.condition_on_return=False), "autoencoder" (encoder pretraining) or "planner"
+    # (the aim-point baseline)
     config.seed = 0  # parameter initialisation and dropout (per step: fold_in(seed, step))
     config.num_devices = 0  # data-parallel devices (batch split over them): 0 = all local ones
     config.init_from = ""  # a DT workdir whose best checkpoint initialises every variable
@@ -69,6 +71,8 @@ def get_config(arg=None):
     config.loss = ml_collections.ConfigDict()
     config.loss.weights = ml_collections.ConfigDict(  # weight of each predicted action's loss
         dict(steer=1.0, acceleration=1.0, drift=1.0, brake=1.0))
+    config.loss.planner_steer_speed = 0.0  # planner only: > 0 also fits the coach's steer
+    # tanh(planner_steer_speed * aim_x) (the planner's loss_steer); 0: the aim-point MSE alone
 
     config.optim = ml_collections.ConfigDict()
     config.optim.learning_rate = 1e-3  # peak learning rate of AdamW

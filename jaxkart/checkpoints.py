@@ -78,6 +78,56 @@ def config_from_dict(data: Mapping) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(_tuples(dict(data)))
 
 
+# ----------------------------------------------------------------------------------------------
+# Old configs: the one upgrade point.
+
+# Fields whose absence from a config (saved before the field existed) means something other
+# than today's default: `upgrade_config` sets the old meaning, so an old run computes what it
+# trained with. Every other missing field meant its default (see configs/default.py).
+OLD_MEANINGS = {
+    # Before conv_impl (commit 5b31906) the convolutions were flax's nn.Conv and
+    # nn.ConvTranspose, which "xla" is (the default "fast": the same parameters, results
+    # equal up to float rounding).
+    "model.conv_impl": "xla",
+    # Before attention_block (commit 1d44f93) attention was one masked einsum (0); the default
+    # 300 is the blocked kernel, equal up to float rounding.
+    "model.attention_block": 0,
+}
+
+
+def upgrade_config(config: ml_collections.ConfigDict | Mapping) -> ml_collections.ConfigDict:
+    """`config` (a ConfigDict, or its dict as config.json holds it) completed to a config of
+    today's code: every field of configs/default.py that it lacks is added, with its
+    OLD_MEANINGS value if it has one, else the default's. The fields it has, unknown ones
+    included, are kept as they are; a complete config comes back equal.
+
+    The one place old configs are made whole: loading one from a checkpoint or a workdir and
+    starting training go through it, so the code reads every field directly.
+    """
+    from configs import default  # here: the default config builds on jaxkart.models
+
+    data = config if isinstance(config, Mapping) else config_to_dict(config)
+    return config_from_dict(_with_missing(data, config_to_dict(default.get_config())))
+
+
+def _with_missing(data: Mapping, defaults: Mapping, prefix: str = "") -> dict:
+    """`data` with the fields of `defaults` it lacks (OLD_MEANINGS first), at every level."""
+    out = dict(data)
+    for key, value in defaults.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            if key not in out:
+                out[key] = _with_missing({}, value, f"{name}.")
+            elif isinstance(out[key], Mapping):
+                out[key] = _with_missing(out[key], value, f"{name}.")
+        elif key not in out:
+            out[key] = OLD_MEANINGS.get(name, value)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Workdirs.
+
 def _flatten(data: Mapping, prefix: str = "") -> dict:
     flat = {}
     for key, value in data.items():
@@ -100,7 +150,9 @@ def check_workdir(workdir: str | os.PathLike, config: ml_collections.ConfigDict)
     """Checks that `workdir` can take `config`, writing nothing; True if it holds a run to resume.
 
     A missing or empty directory starts a new run. One holding config.json resumes only if the
-    config matches (apart from RESUMABLE_CHANGES); anything else is refused.
+    config matches (apart from RESUMABLE_CHANGES); anything else is refused. The stored config
+    is compared as `upgrade_config` completes it (a field added since means its old value);
+    `config` should be upgraded already, as training does.
     """
     workdir = Path(workdir)
     config_file = workdir / CONFIG_FILE
@@ -110,7 +162,7 @@ def check_workdir(workdir: str | os.PathLike, config: ml_collections.ConfigDict)
         except ValueError as e:
             raise CheckpointError(
                 f"{config_file} is not valid JSON ({e}); not touching {workdir}") from None
-        new = config_to_dict(config)
+        old, new = config_to_dict(upgrade_config(old)), config_to_dict(config)
         differences = config_differences(old, new, RESUMABLE_CHANGES)
         if differences:
             old_flat, new_flat = _flatten(old), _flatten(new)
@@ -413,6 +465,7 @@ def load_for_inference(workdir: str | os.PathLike,
     `variables` is {"params": ..., "batch_stats": ...}, placed on the first local device, ready
     for `model.apply(variables, ..., train=False)`. A DT trained on a frozen encoder's cached
     embeddings has that encoder put back under "encoder" in both, as the policy needs it.
+    `config` is upgraded (`upgrade_config`): every field of today's config is there.
     """
     workdir = Path(workdir)
     if which not in ("best", "latest"):
@@ -458,7 +511,7 @@ def load_for_inference(workdir: str | os.PathLike,
     if version != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {directory}/{step} has format version {version}, "
                               f"this code reads {FORMAT_VERSION}")
-    config = config_from_dict(restored.config)
+    config = upgrade_config(restored.config)
     tree = restored[item]
     where = f"checkpoint {directory}/{step}"
     if which == "latest":  # {"state": TrainState fields, "encoder": frozen encoder or None}
@@ -474,19 +527,14 @@ def load_for_inference(workdir: str | os.PathLike,
 
 
 def expected_variables(config: ml_collections.ConfigDict) -> Any:
-    """Shapes of the variables a policy applies for `config` (a frozen encoder included)."""
-    from jaxkart import models  # here: checkpoints itself needs no model
+    """Shapes of the variables a policy applies for (upgraded) `config` (a frozen encoder
+    included): its task's `expected_variables`."""
+    from jaxkart import tasks  # here: checkpoints itself needs no model
 
-    model_config = ml_collections.ConfigDict(config.model)
-    rng = jax.random.PRNGKey(0)
-    if config.get("task", "dt") == "autoencoder":
-        return jax.eval_shape(lambda r: models.init_autoencoder_variables(model_config, r), rng)
-    if config.get("task", "dt") == "planner":
-        from jaxkart import planner
-
-        return jax.eval_shape(lambda r: planner.init_planner_variables(model_config, r), rng)
-    model_config.frozen_encoder = False  # the inference variables carry the encoder either way
-    return jax.eval_shape(lambda r: models.init_variables(model_config, r), rng)
+    if config.task not in tasks.TASKS:
+        raise CheckpointError(f"the config's task {config.task!r} is none this code knows "
+                              f"({', '.join(tasks.TASKS)})")
+    return tasks.get(config.task).expected_variables(config.model)
 
 
 def nonfinite_leaves(tree: Any) -> tuple[list[str], int]:

@@ -450,25 +450,38 @@ def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
     episodes = list_episodes(config.data.store, config.data.episode_filter,
                              image_shape=config.model.image_shape)
     train, val = split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
-    return top_by_return(train, config.data.get("top_fraction", 1.0)), val
+    return top_by_return(train, config.data.top_fraction), val
 
 
 def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:
-    """Sources for config.task: "autoencoder" (frames), "planner" (frames with their aim
-    points) or "dt" (sequences).
+    """The sources of config.task's examples (its `jaxkart.tasks.Task.splits`: frames, frames
+    with their aim points, or sequences) over `episode_splits(config)`.
+
+    embeddings: a frozen encoder's cached embeddings (see `SequenceSource`), for sequences.
+    """
+    from jaxkart import tasks  # here: the tasks build on this module
+
+    train_episodes, val_episodes = episode_splits(config)
+    return tasks.get(config.task).splits(config, train_episodes, val_episodes, embeddings)
+
+
+def frame_splits(train_episodes: Sequence[EpisodeRef], val_episodes: Sequence[EpisodeRef],
+                 aim_points: bool = False) -> Splits:
+    """Single-frame sources (`FrameSource`) of both splits; aim_points: with their aim points."""
+    return Splits(FrameSource(train_episodes, aim_points=aim_points),
+                  FrameSource(val_episodes, aim_points=aim_points),
+                  list(train_episodes), list(val_episodes))
+
+
+def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
+                    val_episodes: Sequence[EpisodeRef],
+                    embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:
+    """Sequence sources (`SequenceSource`) of both splits, windowed as config.data says.
 
     Sequences have model.context_length steps; whole episodes with data.pad_multiple > 0 have
     the longest episode's length rounded up to that multiple (at most model.context_length).
     """
-    train_episodes, val_episodes = episode_splits(config)
-    if config.task == "autoencoder":
-        return Splits(FrameSource(train_episodes), FrameSource(val_episodes),
-                      train_episodes, val_episodes)
-    if config.task == "planner":
-        require_array(train_episodes + val_episodes, "aim_points",
-                      "the planner learns the stored aim points: collect episodes with collect.py")
-        return Splits(FrameSource(train_episodes, aim_points=True),
-                      FrameSource(val_episodes, aim_points=True), train_episodes, val_episodes)
+    train_episodes, val_episodes = list(train_episodes), list(val_episodes)
     length = config.model.context_length
     max_steps = max(e.steps for e in train_episodes + val_episodes)
     if config.data.window == "episode":
@@ -487,14 +500,12 @@ def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = No
     else:
         raise DataError(f"data.window must be episode or sliding, not {config.data.window!r}")
     train_windows = upweighted_windows(train_episodes, train_windows,
-                                       config.data.get("upweight_fraction", 0.0),
-                                       config.data.get("upweight", 1))
+                                       config.data.upweight_fraction, config.data.upweight)
     if max_steps > config.model.max_timestep:
         raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")
     make = lambda episodes, windows: SequenceSource(  # noqa: E731
-        episodes, windows, length, config.data.pad_side, embeddings,
-        config.data.get("action_labels", "executed"))
+        episodes, windows, length, config.data.pad_side, embeddings, config.data.action_labels)
     return Splits(make(train_episodes, train_windows), make(val_episodes, val_windows),
                   train_episodes, val_episodes)
 
@@ -534,10 +545,13 @@ def eval_batches(source, *, batch_size: int, max_batches: int = 0) -> Iterator[d
 
 
 def train_iterator(config, source) -> grain.DatasetIterator:
-    """The config's infinite training iterator (checkpointable: get_state / set_state)."""
+    """The config's infinite training iterator (checkpointable: get_state / set_state).
+
+    data.horizontal_flip mirrors the frames of the tasks whose examples are frames."""
+    from jaxkart import tasks  # here: the tasks build on this module
+
     return iter(train_dataset(
         source, batch_size=config.data.batch_size, seed=config.data.shuffle_seed,
-        horizontal_flip=(config.task in ("autoencoder", "planner")
-                         and config.data.horizontal_flip),
+        horizontal_flip=tasks.get(config.task).flips_frames and config.data.horizontal_flip,
         num_workers=config.data.num_workers,
         prefetch_buffer_size=config.data.prefetch_buffer_size))

@@ -40,7 +40,11 @@ _MASKED_LOGIT = attention_lib.MASKED_LOGIT  # -1e9
 
 
 def default_model_config() -> ml_collections.ConfigDict:
-    """The paper-sized model (TransformerKart's FullModel); presets live in configs/."""
+    """The paper-sized model (TransformerKart's FullModel); presets live in configs/.
+
+    The modules read every field directly: a config saved before a field existed is completed
+    by `checkpoints.upgrade_config` where it is loaded.
+    """
     c = ml_collections.ConfigDict()
     c.image_shape = (96, 128, 3)  # (H, W, C) of the stored uint8 frames
     c.grayscale = False  # convert RGB -> gray inside the model (data stays RGB on disk)
@@ -94,11 +98,6 @@ def _batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
-def _conv_impl(config) -> str:
-    # A config saved before `conv_impl` existed gets the default (parameters are the same).
-    return config.get("conv_impl", "fast")
-
-
 class ResidualBlock(nn.Module):
     """Three 3x3 conv+BN+ReLU (stride 2 on the middle one) plus a 1x1 stride-2 conv+BN shortcut.
 
@@ -143,7 +142,7 @@ class Encoder(nn.Module):
                              f"stem_channels {cfg.stem_channels}")
         bn_mask = None if mask is None else mask[:, None, None, None]
         x = to_model_input(images, cfg.grayscale) - 0.5
-        impl = _conv_impl(cfg)
+        impl = cfg.conv_impl
         x = conv_lib.Conv2D(cfg.stem_channels, (7, 7), strides=(4, 4), padding=((3, 3), (3, 3)),
                             use_bias=False, impl=impl, name="stem_conv")(x)
         x = nn.relu(_batch_norm(train, name="stem_bn")(x, mask=bn_mask))
@@ -179,10 +178,10 @@ class Decoder(nn.Module):
         h, w, c = encoder_output_shape(cfg)
         x = nn.relu(nn.Dense(h * w * c, name="dense")(embeddings)).reshape(-1, h, w, c)
         for i, features in enumerate(reversed(cfg.encoder_channels[:-1])):
-            x = ResidualBlock(features, transpose=True, conv_impl=_conv_impl(cfg),
+            x = ResidualBlock(features, transpose=True, conv_impl=cfg.conv_impl,
                               name=f"block{i}")(x, train=train)
         x = conv_lib.ConvTranspose2D(1 if cfg.grayscale else 3, (7, 7), strides=(4, 4),
-                                     padding="SAME", impl=_conv_impl(cfg), name="head_conv")(x)
+                                     padding="SAME", impl=cfg.conv_impl, name="head_conv")(x)
         x = x[:, : cfg.image_shape[0], : cfg.image_shape[1]]
         return nn.sigmoid(x)
 
@@ -290,7 +289,7 @@ class TransformerBlock(nn.Module):
         cfg = self.config
         self.ln_attn = nn.LayerNorm(epsilon=1e-5)
         self.attention = Attention(cfg.embed_dim, cfg.n_heads, cfg.dropout,
-                                   int(cfg.get("attention_block", 0)))
+                                   int(cfg.attention_block))
         self.ln_mlp = nn.LayerNorm(epsilon=1e-5)
         self.mlp_in = nn.Dense(cfg.mlp_dim, kernel_init=_dense_init)
         self.mlp_out = nn.Dense(cfg.embed_dim, kernel_init=_dense_init)
@@ -424,7 +423,7 @@ class DecisionTransformer(nn.Module):
         """actions [..., 4] with unpredicted (if fixed_action_inputs) and hidden_action_inputs
         actions replaced by their fixed values."""
         cfg = self.config
-        hidden = tuple(cfg.get("hidden_action_inputs", ()))
+        hidden = tuple(cfg.hidden_action_inputs)
         if not cfg.fixed_action_inputs and not hidden:
             return actions
         seen = jnp.array([(name in cfg.predict or not cfg.fixed_action_inputs)
@@ -436,7 +435,7 @@ class DecisionTransformer(nn.Module):
         return self.timestep_embed(jnp.clip(timesteps, 0, self.config.max_timestep - 1))
 
     def _rtg_tokens(self, returns_to_go, timesteps):
-        if not self.config.get("condition_on_return", True):  # behaviour cloning: R_t carries
+        if not self.config.condition_on_return:  # behaviour cloning: R_t carries
             returns_to_go = jnp.zeros_like(returns_to_go)  # nothing, the network is unchanged
         rtg = (returns_to_go / self.config.rtg_scale)[..., None].astype(jnp.float32)
         return self.rtg_embed(rtg) + self._time(timesteps)

@@ -1,17 +1,16 @@
-"""Training: train state, losses, the jitted train/validation steps, and the loop.
+"""Training: train state, the jitted train/validation steps, and the loop.
 
-One loop trains the tasks of config.task:
-  "autoencoder": frames -> AutoEncoder -> MSE against the frame (encoder pretraining);
-  "planner":     frames -> Planner -> MSE against the stored aim points (the aim-point baseline,
-                 jaxkart.planner);
-  "dt":          sequences -> DecisionTransformer -> MSE (steer, acceleration) and
-                 BCE-with-logits (drift, brake) for the predicted actions, masked.
+One loop trains every task of config.task ("dt", "autoencoder", "planner"): the task's entry in
+`jaxkart.tasks` gives its model, examples, loss and variables.
 
 `train_step(state, batch, task)` and `eval_step(state, batch, task)` are module-level pure
 functions, jitted once per `Task` (a static bundle of model, optimizer and loss settings,
 compared by the config it came from). Batches are split over a 1-D device mesh on their
-leading axis; the state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`, so a resumed run
-draws the same dropout masks as an uninterrupted one.
+leading axis; the state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`,
+so a resumed run draws the same dropout masks as an uninterrupted one.
+
+`train_and_evaluate` first completes the config it is given (`checkpoints.upgrade_config`), so
+everything after reads its fields directly.
 """
 
 from __future__ import annotations
@@ -36,12 +35,11 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxkart import checkpoints, fileio, input_pipeline, models
+from jaxkart import checkpoints, fileio, input_pipeline, models, tasks
 from jaxkart import metrics as metrics_lib
-from jaxkart import planner as planner_lib
 
 ACTION_NAMES = models.ACTION_NAMES
-TASKS = ("dt", "autoencoder", "planner")
+TASKS = tuple(tasks.TASKS)  # the config.task values
 
 
 class ConfigError(ValueError):
@@ -76,13 +74,13 @@ class Task:
     """
 
     key: str  # what the rest is built from; the only field compared
-    kind: str  # "dt", "autoencoder" or "planner"
+    name: str  # config.task: the jaxkart.tasks entry the model, inputs and loss come from
     model: nn.Module  # DecisionTransformer, AutoEncoder or Planner
+    model_inputs: Callable[[Mapping[str, jax.Array]], Any]  # batch -> what the model takes
+    loss_sums: tasks.LossSums  # (outputs, batch) -> ({name: masked sum}, mask count)
     optimizer: optax.GradientTransformation
     learning_rate: Callable[[jax.Array], jax.Array]  # the schedule (for logging)
     loss_weights: tuple[tuple[str, float], ...]  # (name, weight) of each loss term
-    grayscale: bool = False  # autoencoder target in grayscale
-    steer_speed: float = 0.0  # planner: also the loss on tanh(steer_speed * aim_x) if > 0
     replicated: NamedSharding | None = None  # sharding of the state
     batch_sharding: NamedSharding | None = None  # sharding of batches (leading axis)
 
@@ -131,72 +129,12 @@ def make_optimizer(optim: ml_collections.ConfigDict,
 
 
 # ----------------------------------------------------------------------------------------------
-# Losses. Each term is returned as a masked sum and the mask count, so validation can add them
-# up over many batches exactly; a step's loss is sum / count.
+# Losses: each task's lives with it (jaxkart.tasks), as masked sums and the mask count, so
+# validation can add them up over many batches exactly; a step's loss is sum / count.
 
-def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array],
-                 predict: Iterable[str]) -> tuple[dict[str, jax.Array], jax.Array]:
-    """Masked sums of the per-step losses of the predicted actions, and the number of steps.
-
-    outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T].
-    MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
-    """
-    mask = batch["mask"].astype(bool)
-    # The targets: the executed actions, or the coach's labels (data.action_labels).
-    actions = batch.get("target_actions", batch["actions"]).astype(jnp.float32)
-    per_step = {
-        "steer": lambda: jnp.square(outputs["steer"] - actions[..., 0]),
-        "acceleration": lambda: jnp.square(outputs["acceleration"] - actions[..., 1]),
-        "drift": lambda: optax.sigmoid_binary_cross_entropy(outputs["drift_logit"],
-                                                            actions[..., 2]),
-        "brake": lambda: optax.sigmoid_binary_cross_entropy(outputs["brake_logit"],
-                                                            actions[..., 3]),
-    }
-    # where, not multiply: whatever the model computes under the mask (even inf) adds nothing.
-    sums = {name: jnp.sum(jnp.where(mask, per_step[name](), 0.0)) for name in predict}
-    return sums, jnp.sum(mask.astype(jnp.float32))
-
-
-def autoencoder_loss_sums(reconstruction: jax.Array, batch: Mapping[str, jax.Array],
-                          grayscale: bool) -> tuple[dict[str, jax.Array], jax.Array]:
-    """Masked sum over frames of each frame's mean squared pixel error, and the frame count.
-
-    reconstruction [N, H, W, C] in [0, 1]; batch["images"] uint8 [N, H, W, 3], batch["mask"] [N].
-    """
-    target = models.to_model_input(batch["images"], grayscale)
-    per_frame = jnp.mean(jnp.square(reconstruction - target), axis=(1, 2, 3))
-    mask = batch["mask"].astype(bool)
-    return ({"reconstruction": jnp.sum(jnp.where(mask, per_frame, 0.0))},
-            jnp.sum(mask.astype(jnp.float32)))
-
-
-def planner_loss_sums(aim: jax.Array, batch: Mapping[str, jax.Array], steer_speed: float = 0.0
-                      ) -> tuple[dict[str, jax.Array], jax.Array]:
-    """Masked sums over frames of each frame's squared aim-point error (mean of x and y), and
-    with steer_speed > 0 of the squared error of the coach's steer at that speed,
-    tanh(steer_speed * aim_x); and the frame count.
-
-    aim [N, 2] predicted; batch["aim_points"] float32 [N, 2], batch["mask"] [N]. The coach
-    steers tanh(|v| aim_x): at 15 m/s an aim error of 0.05 near the centre is a steer error of
-    0.6, which the aim MSE barely sees; the steer term weighs errors as the driving does.
-    """
-    target = batch["aim_points"].astype(jnp.float32)
-    per_frame = jnp.mean(jnp.square(aim - target), axis=-1)
-    mask = batch["mask"].astype(bool)
-    sums = {"aim": jnp.sum(jnp.where(mask, per_frame, 0.0))}
-    if steer_speed > 0:
-        steer_error = jnp.square(jnp.tanh(steer_speed * aim[:, 0])
-                                 - jnp.tanh(steer_speed * target[:, 0]))
-        sums["steer"] = jnp.sum(jnp.where(mask, steer_error, 0.0))
-    return sums, jnp.sum(mask.astype(jnp.float32))
-
-
-def _loss_sums(task: Task, outputs, batch):
-    if task.kind == "autoencoder":
-        return autoencoder_loss_sums(outputs, batch, task.grayscale)
-    if task.kind == "planner":
-        return planner_loss_sums(outputs, batch, task.steer_speed)
-    return dt_loss_sums(outputs, batch, [name for name, _ in task.loss_weights])
+dt_loss_sums = tasks.dt_loss_sums
+autoencoder_loss_sums = tasks.autoencoder_loss_sums
+planner_loss_sums = tasks.planner_loss_sums
 
 
 def _total(task: Task, sums: Mapping[str, jax.Array], count: jax.Array):
@@ -205,10 +143,6 @@ def _total(task: Task, sums: Mapping[str, jax.Array], count: jax.Array):
     means = {f"loss_{name}": sums[name] / denominator for name in sums}
     total = sum(weight * means[f"loss_{name}"] for name, weight in task.loss_weights)
     return total, means
-
-
-def _model_inputs(task: Task, batch):
-    return batch["images"] if task.kind in ("autoencoder", "planner") else batch
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,9 +159,9 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array],
 
     def loss_fn(params):
         outputs, updates = task.model.apply(
-            {"params": params, "batch_stats": state.batch_stats}, _model_inputs(task, batch),
+            {"params": params, "batch_stats": state.batch_stats}, task.model_inputs(batch),
             train=True, rngs={"dropout": dropout_rng}, mutable=["batch_stats"])
-        sums, count = _loss_sums(task, outputs, batch)
+        sums, count = task.loss_sums(outputs, batch)
         loss, means = _total(task, sums, count)
         return loss, (means, updates["batch_stats"])
 
@@ -249,8 +183,8 @@ def eval_step(state: TrainState, batch: Mapping[str, jax.Array],
     if task.batch_sharding is not None:
         batch = jax.lax.with_sharding_constraint(batch, task.batch_sharding)
     outputs = task.model.apply({"params": state.params, "batch_stats": state.batch_stats},
-                               _model_inputs(task, batch), train=False)
-    sums, count = _loss_sums(task, outputs, batch)
+                               task.model_inputs(batch), train=False)
+    sums, count = task.loss_sums(outputs, batch)
     return {**sums, "count": count}
 
 
@@ -300,21 +234,10 @@ def batch_putter(mesh: Mesh) -> Callable[[Mapping[str, np.ndarray]], dict[str, j
 
 
 def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Task:
-    """The static part of the steps for config.task."""
-    model_config = ml_collections.FrozenConfigDict(config.model)
+    """The static part of the steps for config.task (its `jaxkart.tasks` entry)."""
+    task = tasks.get(config.task)
     tx, schedule = make_optimizer(config.optim, config.train.steps)
-    steer_speed = 0.0
-    if config.task == "autoencoder":
-        model = models.AutoEncoder(model_config)
-        weights = (("reconstruction", 1.0),)
-    elif config.task == "planner":
-        model = planner_lib.Planner(model_config)
-        steer_speed = float(config.loss.get("planner_steer_speed", 0.0))
-        weights = (("aim", 1.0),) + ((("steer", 1.0),) if steer_speed > 0 else ())
-    else:
-        model = models.DecisionTransformer(model_config)
-        weights = tuple((name, float(config.loss.weights[name])) for name in ACTION_NAMES
-                        if name in config.model.predict)
+    weights = task.loss_weights(config)
     replicated = batch_sharding = None
     if mesh is not None:
         replicated = NamedSharding(mesh, PartitionSpec())
@@ -323,21 +246,18 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
         "task": config.task, "model": checkpoints.config_to_dict(config.model),
         "optim": checkpoints.config_to_dict(config.optim),
         "steps": config.train.steps if config.optim.schedule == "cosine" else None,
-        "loss_weights": weights, "steer_speed": steer_speed,
+        "loss_weights": weights, "loss": checkpoints.config_to_dict(config.loss),
         "devices": None if mesh is None else [d.id for d in mesh.devices.flat]}, sort_keys=True)
-    return Task(key=key, kind=config.task, model=model, optimizer=tx, learning_rate=schedule,
-                loss_weights=weights, grayscale=bool(config.model.grayscale),
-                steer_speed=steer_speed,
-                replicated=replicated, batch_sharding=batch_sharding)
+    return Task(key=key, name=task.name,
+                model=task.model(ml_collections.FrozenConfigDict(config.model)),
+                model_inputs=task.model_inputs, loss_sums=task.loss_sums(config), optimizer=tx,
+                learning_rate=schedule, loss_weights=weights, replicated=replicated,
+                batch_sharding=batch_sharding)
 
 
 def init_variables(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
     """Freshly initialised {"params", "batch_stats"} of config.task's model."""
-    if config.task == "autoencoder":
-        return dict(models.init_autoencoder_variables(config.model, rng))
-    if config.task == "planner":
-        return dict(planner_lib.init_planner_variables(config.model, rng))
-    return dict(models.init_variables(config.model, rng))
+    return tasks.get(config.task).init_variables(config.model, rng)
 
 
 def _fresh_encoder(model_config, rng: jax.Array) -> dict:
@@ -367,7 +287,7 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
     skips both (the structure is the same).
     """
     variables = init_variables(config, rng)
-    frozen = config.task == "dt" and config.model.frozen_encoder
+    frozen = tasks.get(config.task).frozen_encoder(config)
     encoder = None
     if config.init_from and load_init:
         _, loaded = checkpoints.load_for_inference(config.init_from, "best")
@@ -484,8 +404,9 @@ def _progress(items, enabled: bool, desc: str):
 
 def validate_config(config: ml_collections.ConfigDict) -> None:
     """Raises ConfigError on a config that cannot run (before anything is written)."""
-    if config.task not in TASKS:
+    if config.task not in tasks.TASKS:
         raise ConfigError(f"task must be one of {TASKS}, not {config.task!r}")
+    task = tasks.get(config.task)
     shape = config.model.image_shape
     if (not isinstance(shape, tuple | list) or len(shape) != 3 or shape[-1] != 3
             or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in shape)):
@@ -499,15 +420,16 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for name in predict:
         if name not in config.loss.weights:
             raise ConfigError(f"loss.weights has no weight for predicted action {name!r}")
-    hidden = config.model.get("hidden_action_inputs", ())
+    hidden = config.model.hidden_action_inputs
     if any(name not in ACTION_NAMES for name in hidden):
         raise ConfigError(f"model.hidden_action_inputs must be a tuple of names from "
                           f"{ACTION_NAMES}, e.g. \"('drift',)\", not {hidden!r}")
-    if config.task in ("autoencoder", "planner") and config.model.frozen_encoder:
-        raise ConfigError(f"the {config.task} trains the encoder: model.frozen_encoder must be "
+    if config.model.frozen_encoder and not task.can_freeze_encoder:
+        raise ConfigError(f"the {task.name} trains the encoder: model.frozen_encoder must be "
                           f"False")
-    if config.task == "autoencoder" and (config.init_from or config.init_encoder_from):
-        raise ConfigError("init_from / init_encoder_from apply to task=dt or planner only")
+    if (config.init_from or config.init_encoder_from) and not task.takes_init:
+        takers = " or ".join(t.name for t in tasks.TASKS.values() if t.takes_init)
+        raise ConfigError(f"init_from / init_encoder_from apply to task={takers} only")
     if config.init_from and config.init_encoder_from:
         raise ConfigError("set init_from (all variables) or init_encoder_from, not both")
     if not config.embedding_cache:
@@ -588,6 +510,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if not workdir:
         raise ConfigError("--workdir is required")
     workdir = Path(workdir)
+    config = checkpoints.upgrade_config(config)  # every field there: the code reads them all
     validate_config(config)
     resume = checkpoints.check_workdir(workdir, config)
 

@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     except checkpoints.CheckpointError as error:
         print(f"drift_calibration: error: {error}", file=sys.stderr)
         return 2
-    if config.get("task") != "dt" or "drift" not in config.model.predict:
+    if config.task != "dt" or "drift" not in config.model.predict:
         print(f"drift_calibration: error: {args.workdir} is not a DT that predicts drift",
               file=sys.stderr)
         return 2

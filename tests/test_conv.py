@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxkart import conv, models
+from configs import default
+from jaxkart import checkpoints, conv, models
 
 RTOL = ATOL = 1e-5  # float32: the implementations differ only in summation order
 
@@ -181,12 +182,14 @@ def _config(impl, **overrides):
 
 def test_default_is_fast_and_old_configs_work():
     assert models.default_model_config().conv_impl == "fast"
-    cfg = models.default_model_config()
-    del cfg["conv_impl"]  # a config saved before the field existed
+    old = checkpoints.config_to_dict(default.get_config())
+    del old["model"]["conv_impl"]  # a config saved before the field existed
+    cfg = checkpoints.upgrade_config(old).model
+    assert cfg.conv_impl == "xla"  # what such a config meant: plain nn.Conv
     images = jnp.zeros((2, 96, 128, 3), jnp.uint8)
     variables = jax.eval_shape(lambda: models.Encoder(cfg).init(jax.random.key(0), images,
                                                                 train=False))
-    assert variables["params"]["stem_conv"]["kernel"].shape == (7, 7, 3, 16)
+    assert variables["params"]["stem_conv"]["kernel"].shape[:3] == (7, 7, 3)
 
 
 @pytest.mark.slow

@@ -84,8 +84,8 @@ def _train_setup(size: str, frozen: bool, batch: int, time_steps: int, overrides
     params = sum(x.size for x in jax.tree_util.tree_leaves(state.params))
     info = {"framework": "jax", "jax_version": jax.__version__,
             "encoder": "frozen (cached embeddings)" if frozen else "trained end to end",
-            "conv_impl": str(config.model.get("conv_impl", "xla")),
-            "attention_block": int(config.model.get("attention_block", 0)),
+            "conv_impl": str(config.model.conv_impl),
+            "attention_block": int(config.model.attention_block),
             "batch": batch, "time": time_steps, "devices": len(mesh.devices.flat),
             "device": str(jax.devices()[0].device_kind), "compile_s": compile_s,
             "params": int(params), "flops_per_step": flops}

@@ -50,7 +50,7 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
     except checkpoints.CheckpointError as e:
         raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
                               ) from None
-    task = config.get("task", "dt")
+    task = config.task
     if task != "dt":
         raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
                               f"model, not a Decision Transformer; {hint}")
@@ -90,7 +90,7 @@ def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
     except checkpoints.CheckpointError as e:
         raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
                               ) from None
-    task = config.get("task", "dt")
+    task = config.task
     if task != "planner":
         raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
                               f"model, not an aim-point planner; {hint}")
