@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from jaxkart import fileio
-from jaxkart.evaluation.checks import check_controllers, check_dt, check_planner, check_track
+from jaxkart.evaluation.checks import check_controllers, check_track
 from jaxkart.evaluation.episodes import (
     PROTOCOL_FILE,
     check_out_dir,
@@ -40,20 +40,12 @@ from jaxkart.evaluation.episodes import (
 )
 from jaxkart.evaluation.protocol import (
     DIFFICULTIES,
-    UNPERTURBED,
     EvaluationError,
     Protocol,
-    parse_controller,
     parse_controllers,
-    perturbation,
 )
-from jaxkart.evaluation.report import plot_bars, write_results
+from jaxkart.evaluation.report import write_results
 from jaxkart.workers import MAX_ATTEMPTS
-
-# The names the tests and scripts/plot_controllers.py use as `jaxkart.evaluate.<name>`.
-__all__ = ["UNPERTURBED", "EvaluationError", "Protocol", "check_dt", "check_planner",
-           "evaluate", "parse_controller", "parse_controllers", "perturbation", "plot_bars",
-           "read_record", "write_results"]
 
 
 def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",

@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 
-from jaxkart import evaluate
+from jaxkart.evaluation import report
 
 
 def main(argv=None) -> int:
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     runs = summary.get("runs_per_controller")
     track = summary.get("protocol", {}).get("track", "")
     label = "steps (lower is faster)" if args.key == "steps" else "return"
-    evaluate.plot_bars([rows[n] for n in names], args.key, args.out, label,
+    report.plot_bars([rows[n] for n in names], args.key, args.out, label,
                        f"median {args.key}, {runs} runs on {track} (whiskers: min, max)")
     print(f"plot_controllers: wrote {args.out}")
     return 0

@@ -16,8 +16,9 @@ from test_evaluate import assert_one_line_error, evaluate_py, table_rows
 
 from configs import planner as planner_config
 from jaxkart import checkpoints, episode_store, input_pipeline, planner, training
-from jaxkart import evaluate as ev
 from jaxkart import metrics as metrics_lib
+from jaxkart.evaluation import checks
+from jaxkart.evaluation import protocol as proto
 
 
 def tiny_config(store, **train):
@@ -160,29 +161,29 @@ def test_resume_is_bit_identical_and_loads_for_inference(store, workdir, tmp_pat
 
 
 def test_planner_controllers_parse_and_check(workdir, tmp_path):
-    specs = ev.parse_controllers(
+    specs = proto.parse_controllers(
         "planner:runs/p,nd=planner_nodrift:runs/p@latest,coach,dt:runs/full")
     assert [s.name for s in specs] == ["planner:p", "nd", "coach", "dt:full"]
     assert [s.kind for s in specs] == ["planner", "planner", "coach", "dt"]
     assert [s.drift for s in specs[:2]] == [True, False]
     assert specs[0].which == "best" and specs[1].which == "latest"
     assert specs[0].render and specs[0].perturbable
-    assert ev.parse_controller("planner_nodrift:a/p@latest").name == "planner_nodrift:p@latest"
-    with pytest.raises(ev.EvaluationError, match="@best or @latest"):
-        ev.parse_controller("planner:runs/p@newest")
-    with pytest.raises(ev.EvaluationError, match="unknown controller 'planner:'"):
-        ev.parse_controller("planner:")
+    assert proto.parse_controller("planner_nodrift:a/p@latest").name == "planner_nodrift:p@latest"
+    with pytest.raises(proto.EvaluationError, match="@best or @latest"):
+        proto.parse_controller("planner:runs/p@newest")
+    with pytest.raises(proto.EvaluationError, match="unknown controller 'planner:'"):
+        proto.parse_controller("planner:")
 
-    checked = ev.check_planner(ev.parse_controller(f"planner:{workdir}"), ev.Protocol())
+    checked = checks.check_planner(proto.parse_controller(f"planner:{workdir}"), proto.Protocol())
     assert checked.checkpoint_step == 2 and checked.image_shape == (96, 128, 3)
     assert checked.describe()["drift"] and checked.describe()["kind"] == "planner"
-    latest = ev.check_planner(ev.parse_controller(f"planner:{workdir}@latest"), ev.Protocol())
+    latest = checks.check_planner(proto.parse_controller(f"planner:{workdir}@latest"), proto.Protocol())
     assert latest.checkpoint_step == 4
-    with pytest.raises(ev.EvaluationError, match="not a Decision Transformer"):
-        ev.check_dt(ev.parse_controller(f"dt:{workdir}"), ev.Protocol())
+    with pytest.raises(proto.EvaluationError, match="not a Decision Transformer"):
+        checks.check_dt(proto.parse_controller(f"dt:{workdir}"), proto.Protocol())
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ev.EvaluationError, match="no best checkpoint.*configs/planner.py"):
-        ev.check_planner(ev.parse_controller(f"planner:{tmp_path / 'empty'}"), ev.Protocol())
+    with pytest.raises(proto.EvaluationError, match="no best checkpoint.*configs/planner.py"):
+        checks.check_planner(proto.parse_controller(f"planner:{tmp_path / 'empty'}"), proto.Protocol())
 
 
 def test_bad_planner_workdir_is_one_line(tmp_path):
@@ -213,7 +214,7 @@ def test_planner_runs_the_protocol_in_the_game(workdir, tmp_path):
             assert record["steps"] == 60 and record["checkpoint_step"] == 2
         # The coach's start perturbation, cut short by the time limit after the countdown.
         assert perturbed["perturbed"] and perturbed["perturb_start"] >= 40
-        assert perturbed["perturb_steps"] == min(len(ev.perturbation(1234)),
+        assert perturbed["perturb_steps"] == min(len(proto.perturbation(1234)),
                                                  60 - perturbed["perturb_start"])
         assert unperturbed["perturb_steps"] == 0
         # The planner acts: its heuristic's drift is off for nd, and it decides every step

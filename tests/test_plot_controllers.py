@@ -6,7 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from jaxkart import evaluate as ev
+from jaxkart.evaluation import protocol as proto
+from jaxkart.evaluation import report
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -22,8 +23,8 @@ def test_plot_controllers(tmp_path):
                 "return": 0.0, "finished": True, "rescues": 0, "perturbed": True}
                for name, kind, steps in (("coach", "coach", 609), ("dt", "dt", 601),
                                          ("other", "dt", 700)) for r in range(3)]
-    unperturbed = [dict(r, run=ev.UNPERTURBED) for r in records if r["run"] == 0]
-    ev.write_results(tmp_path, records, unperturbed, ev.Protocol(), runs=3)
+    unperturbed = [dict(r, run=proto.UNPERTURBED) for r in records if r["run"] == 0]
+    report.write_results(tmp_path, records, unperturbed, proto.Protocol(), runs=3)
     out = tmp_path / "key.png"
     run = plot(tmp_path / "summary.json", "--controllers", "dt,coach", "--out", out)
     assert run.returncode == 0, run.stderr

@@ -30,8 +30,9 @@ from conftest import TINY_IMAGES, tiny_dt_config, write_synthetic_store
 
 from configs import default
 from jaxkart import checkpoints, episode_store, input_pipeline, models, training
-from jaxkart import evaluate as ev
 from jaxkart import metrics as metrics_lib
+from jaxkart.evaluation import checks, episodes
+from jaxkart.evaluation import protocol as proto
 
 ROOT = Path(__file__).resolve().parents[1]
 IMAGES = TINY_IMAGES
@@ -444,10 +445,10 @@ def _nan_workdir(path: Path, task: str) -> Path:
 @pytest.mark.parametrize("kind", ["dt", "planner"])
 def test_evaluation_refuses_non_finite_parameters(tmp_path, kind):
     workdir = _nan_workdir(tmp_path / "run", kind)
-    spec = ev.parse_controller(f"{kind}:{workdir}")
-    check = {"dt": ev.check_dt, "planner": ev.check_planner}[kind]
-    with pytest.raises(ev.EvaluationError) as error:
-        check(spec, ev.Protocol())
+    spec = proto.parse_controller(f"{kind}:{workdir}")
+    check = {"dt": checks.check_dt, "planner": checks.check_planner}[kind]
+    with pytest.raises(proto.EvaluationError) as error:
+        check(spec, proto.Protocol())
     assert_one_line_error(error.value, "non-finite parameters", "1 of", str(workdir),
                           "train.py")
     record(f"evaluate: a {kind} checkpoint with NaN parameters (B3)",
@@ -461,8 +462,8 @@ def test_evaluate_py_refuses_a_nan_or_damaged_checkpoint(tmp_path):
     assert_one_line(proc, "evaluate.py: error:", "non-finite parameters")
     assert not out.exists()
     os.truncate(_largest(workdir / "best" / "1" / "variables"), 100)
-    with pytest.raises(ev.EvaluationError) as error:
-        ev.check_dt(ev.parse_controller(f"dt:{workdir}"), ev.Protocol())
+    with pytest.raises(proto.EvaluationError) as error:
+        checks.check_dt(proto.parse_controller(f"dt:{workdir}"), proto.Protocol())
     assert_one_line_error(error.value, "is damaged", "bytes")
     record("evaluate.py: a DT checkpoint with NaN parameters (B3)", "one line; nothing written")
     record("evaluate: a damaged best checkpoint", "one line naming the file")
@@ -831,7 +832,7 @@ def test_evaluation_killed_at_five_points_keeps_its_runs(tmp_path):
 
     def check():
         for path in sorted((out / "runs").rglob("*.json")) if out.is_dir() else []:
-            assert ev.read_record(path) is not None, path  # whole runs only
+            assert episodes.read_record(path) is not None, path  # whole runs only
             kept.setdefault(str(path), (path.stat().st_ino, path.stat().st_mtime_ns))
 
     kills = kill_points([*args, "--out", out], r"^  \S.* \(seed \d+", r"^evaluate: ", check)
