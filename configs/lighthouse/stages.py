@@ -46,9 +46,11 @@ def dt_rows(n: int) -> list[str]:
 
 
 def explore_rows(n: int) -> list[str]:
-    out = [f"DriftModel_x1_exec=dt:{dt.explore_workdir(1, 'executed')}#target={DT_TARGET:g}",
-           f"DriftModel_top25=dt:{paths.CLOSED}/drift_top25#target={DT_TARGET:g}"]
-    return out + [f"DriftModel_x{r}=dt:{dt.explore_workdir(r)}#target={DT_TARGET:g}"
+    """Rows named <Family>_r<N>_<variant>, as jaxkart.rounds_report groups them."""
+    out = [f"DriftModel_r1_explore_exec=dt:{dt.explore_workdir(1, 'executed')}"
+           f"#target={DT_TARGET:g}",
+           f"DriftModel_r1_top25=dt:{paths.CLOSED}/drift_top25#target={DT_TARGET:g}"]
+    return out + [f"DriftModel_r{r}_explore=dt:{dt.explore_workdir(r)}#target={DT_TARGET:g}"
                   for r in range(1, n + 1)]
 
 
