@@ -4,8 +4,11 @@
 
 Race tracks are told apart from arenas, soccer fields, cutscenes and internal tracks by the
 game's own track data (jaxkart.env.race_tracks). Each track runs in its own process (pystk2
-starts once per process and the tracks differ in nothing else); the time limit is generous
-(LIMIT_PER_METRE steps per metre of the lap) so a slow lap is measured, not cut.
+starts once per process and the tracks differ in nothing else). The time limit comes from the
+track: LIMIT_PER_METRE steps per metre of its lap (the coach and the AI need 0.6-0.9), generous
+so that a slow lap is measured, not cut. The environment is the default one (the reference's
+rescue rule, which moves nothing in pystk2 0.4.0; no `recover_after`), so a lap here is
+driven without help.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import argparse
 import json
 import subprocess
 import sys
+import time
 
 from jaxkart import fileio
 
@@ -89,14 +93,18 @@ def main(argv=None) -> int:
         return 2
     from tqdm import tqdm
 
+    start = time.monotonic()
     rows = [run_in_subprocess(t, args.seed) for t in tqdm(tracks, unit="track")]
+    elapsed = time.monotonic() - start
     table = markdown(rows)
     print(table)
     if args.out:
         header = (f"# The coach and the game AI on every race track\n\n"
                   f"`python -m jaxkart.track_survey --out {args.out}`: one unrendered lap each, "
                   f"race seed {args.seed}, difficulty 0, time limit {LIMIT_PER_METRE:g} steps "
-                  "per metre; steps per lap / rescues by the environment.\n\n")
+                  "per metre of the lap; steps per lap / rescues counted by the environment "
+                  "(stuck moments: pystk2 0.4.0 ignores the rescue action, nothing moves the "
+                  f"kart). {len(rows)} tracks in {elapsed:.0f} s.\n\n")
         fileio.write_text(args.out, header + table)
         fileio.write_json(str(args.out) + ".json", rows)
     return 0
