@@ -31,11 +31,11 @@ def checkpoint_step(workdir: Path, which: str) -> int | None:
     return max(steps) if steps else None
 
 
-def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
-    """Loads a DT's checkpoint and checks the model runs on it; returns the spec completed
-    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
-    hint = (f"to fix: train one (python train.py --config configs/full.py --workdir "
-            f"{spec.workdir}), point dt:<workdir> at a DT training workdir"
+def _load_checked(spec: ControllerSpec, task: str, described: str, config_file: str):
+    """A controller's checkpoint loaded and checked (a workdir, a checkpoint of `task`, finite
+    parameters); returns (config, variables, hint). Raises EvaluationError saying what to do."""
+    hint = (f"to fix: train one (python train.py --config {config_file} --workdir "
+            f"{spec.workdir}), point {spec.kind}:<workdir> at a {described} training workdir"
             + (" or try @latest" if spec.which == "best" else ""))
     if not Path(spec.workdir).is_dir():
         raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
@@ -43,71 +43,71 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
     try:
         from jaxkart import checkpoints
     except ImportError as e:
-        raise EvaluationError(f"controller {spec.name!r}: DT controllers need "
-                              f"jaxkart.checkpoints ({e})") from None
-    try:
-        config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
-    except checkpoints.CheckpointError as e:
-        raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
-                              ) from None
-    task = config.task
-    if task != "dt":
-        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
-                              f"model, not a Decision Transformer; {hint}")
-    _check_finite(spec, variables, hint)
-    model_config = config.model
-    if int(model_config.max_timestep) < protocol.max_steps:
-        raise EvaluationError(
-            f"controller {spec.name!r}: the model's max_timestep {model_config.max_timestep} "
-            f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
-    try:
-        _check_model_runs(model_config, variables)
-    except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
-        raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
-                              f"does not fit its model ({first}); {hint}") from None
-    return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
-                   checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
-
-
-def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
-    """Loads a planner's checkpoint and checks the model runs on it; returns the spec completed
-    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
-    del protocol  # the planner has no time limit of its own
-    hint = (f"to fix: train one (python train.py --config configs/planner.py --workdir "
-            f"{spec.workdir}), point planner:<workdir> at a planner training workdir"
-            + (" or try @latest" if spec.which == "best" else ""))
-    if not Path(spec.workdir).is_dir():
-        raise EvaluationError(f"controller {spec.name!r}: no training workdir {spec.workdir}; "
-                              f"{hint}")
-    try:
-        from jaxkart import checkpoints, planner
-    except ImportError as e:
-        raise EvaluationError(f"controller {spec.name!r}: planner controllers need JAX "
+        raise EvaluationError(f"controller {spec.name!r}: {spec.kind} controllers need JAX "
                               f"({e})") from None
     try:
         config, variables = checkpoints.load_for_inference(spec.workdir, spec.which)
     except checkpoints.CheckpointError as e:
         raise EvaluationError(f"controller {spec.name!r}: {str(e).rstrip('?.')}; {hint}"
                               ) from None
-    task = config.task
-    if task != "planner":
-        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a {task!r} "
-                              f"model, not an aim-point planner; {hint}")
+    if config.task != task:
+        article = "an" if described[0] in "aeiou" else "a"
+        raise EvaluationError(f"controller {spec.name!r}: {spec.workdir} holds a "
+                              f"{config.task!r} model, not {article} {described}; {hint}")
     _check_finite(spec, variables, hint)
-    model_config = config.model
-    try:
-        import jax
+    return config, variables, hint
 
-        images = jax.numpy.zeros((1, *model_config.image_shape), jax.numpy.uint8)
-        jax.eval_shape(lambda v: planner.predict_aim(v, images, config=model_config),
-                       variables)
+
+def _traced(spec: ControllerSpec, hint: str, trace) -> ControllerSpec:
+    """Runs `trace()` (an eval_shape of the model on its checkpoint); returns the spec completed
+    with the image shape and the checkpoint step, or raises one line if the model does not fit.
+    """
+    try:
+        model_config = trace()
     except Exception as e:  # noqa: BLE001 - flax raises many kinds; report one line
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
         raise EvaluationError(f"controller {spec.name!r}: the checkpoint in {spec.workdir} "
                               f"does not fit its model ({first}); {hint}") from None
     return replace(spec, image_shape=tuple(int(x) for x in model_config.image_shape),
                    checkpoint_step=checkpoint_step(Path(spec.workdir), spec.which))
+
+
+def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a DT's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    config, variables, hint = _load_checked(spec, "dt", "Decision Transformer",
+                                            "configs/full.py")
+    model_config = config.model
+    if int(model_config.max_timestep) < protocol.max_steps:
+        raise EvaluationError(
+            f"controller {spec.name!r}: the model's max_timestep {model_config.max_timestep} "
+            f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
+
+    def trace():
+        _check_model_runs(model_config, variables)
+        return model_config
+
+    return _traced(spec, hint, trace)
+
+
+def check_planner(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
+    """Loads a planner's checkpoint and checks the model runs on it; returns the spec completed
+    (image shape, checkpoint step). Raises EvaluationError saying what to do."""
+    del protocol  # the planner has no time limit of its own
+    config, variables, hint = _load_checked(spec, "planner", "aim-point planner",
+                                            "configs/planner.py")
+
+    def trace():
+        import jax
+
+        from jaxkart import planner
+
+        images = jax.numpy.zeros((1, *config.model.image_shape), jax.numpy.uint8)
+        jax.eval_shape(lambda v: planner.predict_aim(v, images, config=config.model),
+                       variables)
+        return config.model
+
+    return _traced(spec, hint, trace)
 
 
 # The checks of each kind of controller that loads a checkpoint.
