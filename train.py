@@ -7,6 +7,11 @@
 Rerunning the same command resumes from the workdir's latest checkpoint. Any config field can
 be overridden: --config.train.steps=1000, --config.model.frozen_encoder=True, ...
 It restarts itself once with tcmalloc preloaded (jaxkart.malloc; JAXKART_MALLOC=system: not).
+
+Several processes train as one run (jax.distributed; docs/scaling.md): start the same command
+on each with --coordinator_address=HOST:PORT (process 0's) --num_processes=N --process_id=I,
+or under SLURM / on a Cloud TPU slice with JAXKART_DISTRIBUTED=1 and no flags (JAX reads the
+cluster's environment). With neither, one process, as always.
 """
 
 import logging
@@ -23,6 +28,10 @@ try:  # without --config, the default file and its overrides are read here
 except cli.BAD_FLAG as e:
     sys.exit(cli.flag_error(e, "train.py: "))
 flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and plots.")
+flags.DEFINE_string("coordinator_address", None, "Several processes: HOST:PORT of process 0, "
+                    "where the others join it (jax.distributed.initialize).")
+flags.DEFINE_integer("num_processes", None, "Several processes: how many train this run.")
+flags.DEFINE_integer("process_id", None, "Several processes: this one's index, 0 .. N-1.")
 FLAGS = flags.FLAGS
 
 
@@ -33,7 +42,14 @@ def main(argv):
     logging.getLogger("absl").addFilter(
         lambda record: record.levelno >= logging.WARNING or "orbax" not in record.pathname)
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
-    from jaxkart import malloc, training
+    from jaxkart import distributed, malloc, training
+
+    # Before anything starts JAX's backend; without the flags or JAXKART_DISTRIBUTED=1 a no-op.
+    try:
+        distributed.initialize(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
+    except (RuntimeError, ValueError) as e:  # no coordinator, settings missing or wrong
+        sys.exit(f"train.py: error: cannot join the other processes: "
+                 f"{cli.last_line(str(e) or repr(e))}")
 
     logging.info("memory allocator: %s", malloc.loaded())
 

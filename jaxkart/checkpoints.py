@@ -13,6 +13,10 @@ at any point leaves only whole checkpoints; the rerun resumes from the latest. O
 complete, `files.json` beside its items records every file's size and CRC-32, so a file damaged
 later is found before Orbax reads it: resuming skips a damaged checkpoint for the newest intact
 one, moving it aside to `<step>.corrupt` (never deleting it) and saying so in one line.
+
+With several training processes (`jaxkart.distributed`) every one calls every save and restore
+(Orbax writes one checkpoint for all); files.json, config.json and the moves aside are process
+0's, the others waiting for them where they read what it writes.
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ import gc
 import json
 import logging
 import os
+import sys
+import threading
 import zlib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -31,7 +37,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jaxkart import fileio
+from jaxkart import distributed, fileio
 
 CONFIG_FILE = "config.json"
 LATEST_DIR = "checkpoints"
@@ -298,13 +304,25 @@ def checkpoint_damage(step_dir: str | os.PathLike, items: Iterable[str] = ()) ->
     return None
 
 
-def _move_aside(step_dir: Path) -> Path:
-    """Renames a damaged step directory to <step>.corrupt (.corrupt.2, ... if taken)."""
+def _aside_name(step_dir: Path) -> Path:
+    """Where `_move_aside` puts a damaged step directory: <step>.corrupt (.corrupt.2, ...)."""
     target, n = step_dir.with_name(step_dir.name + CORRUPT_SUFFIX), 1
     while target.exists():
         n += 1
         target = step_dir.with_name(f"{step_dir.name}{CORRUPT_SUFFIX}.{n}")
-    os.rename(step_dir, target)
+    return target
+
+
+def _move_aside(step_dir: Path) -> Path:
+    """Renames a damaged step directory to <step>.corrupt (.corrupt.2, ... if taken).
+
+    With several processes, all call it: process 0 renames once all have read the directory,
+    and all return once it has."""
+    distributed.barrier(f"jaxkart: checkpoint {step_dir.name} found damaged")
+    target = _aside_name(step_dir)
+    if distributed.is_main():
+        os.rename(step_dir, target)
+    distributed.barrier(f"jaxkart: checkpoint {step_dir.name} moved aside")
     return target
 
 
@@ -315,7 +333,24 @@ def _quiet_failed_read() -> None:
     asyncio_logger = logging.getLogger("asyncio")
     if not any(isinstance(f, _NeverRetrievedFilter) for f in asyncio_logger.filters):
         asyncio_logger.addFilter(_NeverRetrievedFilter())
+    # Reads still running when their event loop closes raise "Event loop is closed" in Orbax's
+    # threads or as unraisable exceptions (at exit, under load): nothing is lost, keep them off
+    # stderr. Every other exception is reported as before.
+    if not getattr(sys.unraisablehook, "_jaxkart", False):
+        sys.unraisablehook = _unless_closed_loop(sys.unraisablehook, lambda a: a.exc_value)
+        threading.excepthook = _unless_closed_loop(threading.excepthook, lambda a: a.exc_value)
     gc.collect()
+
+
+def _unless_closed_loop(hook, value_of):
+    """`hook`, silent for the RuntimeError("Event loop is closed") of an abandoned read."""
+    def quiet(args):
+        value = value_of(args)
+        if isinstance(value, RuntimeError) and "Event loop is closed" in str(value):
+            return
+        hook(args)
+    quiet._jaxkart = True
+    return quiet
 
 
 class _NeverRetrievedFilter(logging.Filter):
@@ -420,8 +455,11 @@ class Checkpoints:
         return restored.state, restored.data, restored.progress
 
     def _finish(self, manager: ocp.CheckpointManager) -> None:
-        """Waits for `manager`'s saves, then records the files of its finished steps."""
+        """Waits for `manager`'s saves, then records the files of its finished steps (process 0,
+        which finishes them)."""
         manager.wait_until_finished()
+        if not distributed.is_main():
+            return
         for step in manager.all_steps():
             step_dir = Path(manager.directory) / str(step)
             if step_dir.is_dir() and not (step_dir / FILES_MANIFEST).exists():

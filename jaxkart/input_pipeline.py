@@ -512,20 +512,34 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
 
 def train_dataset(source, *, batch_size: int, seed: int, horizontal_flip: bool = False,
                   num_epochs: int | None = None, num_workers: int = 0,
-                  prefetch_buffer_size: int = 2) -> grain.IterDataset:
+                  prefetch_buffer_size: int = 2, shard_index: int = 0,
+                  shard_count: int = 1) -> grain.IterDataset:
     """Shuffled (reshuffled each epoch by `seed`), batched, prefetched training batches.
 
     Infinite unless num_epochs is given; the last partial batch of the stream is dropped so
     every batch has `batch_size` examples. num_workers > 0 reads in that many worker processes
     (the calling script needs an `if __name__ == "__main__"` guard).
+
+    shard_count > 1 (one shard per training process): every shard follows the same shuffled
+    stream and yields only its rows of each batch, [shard_index * b, (shard_index + 1) * b)
+    with b = batch_size // shard_count, reading no other: the shards' batches stacked in
+    shard order are the batches of one unsharded stream, so a run of several processes trains
+    on what one process would, and the iterator's state (its step count) is the same in all.
     """
     if len(source) < batch_size:
         raise DataError(f"the training split has {len(source)} examples, fewer than the batch "
                         f"size {batch_size}")
+    if not 0 <= shard_index < shard_count or batch_size % shard_count:
+        raise DataError(f"the batch size {batch_size} does not split into {shard_count} "
+                        f"shards (shard {shard_index})")
     dataset = grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs)
-    if horizontal_flip:
+    if horizontal_flip:  # before sharding: each example's flip depends on its place in the stream
         dataset = dataset.random_map(HorizontalFlip(), seed=seed + 1)
-    dataset = dataset.batch(batch_size, drop_remainder=True)
+    dataset = dataset.batch(batch_size // shard_count, drop_remainder=True)
+    if shard_count > 1:
+        # Batch s of the unsharded stream is local batches s*n .. s*n+n-1 of this one; shard p
+        # takes the p-th of each group (lazily: the others' examples are never read).
+        dataset = dataset[:len(dataset) // shard_count * shard_count][shard_index::shard_count]
     iter_dataset = dataset.to_iter_dataset(
         grain.ReadOptions(num_threads=max(1, prefetch_buffer_size),
                           prefetch_buffer_size=max(1, prefetch_buffer_size)))
@@ -535,17 +549,34 @@ def train_dataset(source, *, batch_size: int, seed: int, horizontal_flip: bool =
     return iter_dataset
 
 
-def eval_batches(source, *, batch_size: int, max_batches: int = 0) -> Iterator[dict]:
-    """Every example of `source` once, in order, in padded batches (in-process, deterministic)."""
+def eval_batches(source, *, batch_size: int, max_batches: int = 0, shard_index: int = 0,
+                 shard_count: int = 1) -> Iterator[dict]:
+    """Every example of `source` once, in order, in padded batches (in-process, deterministic).
+
+    shard_count > 1: of each batch, shard `shard_index`'s rows only (as `train_dataset`), padded
+    to batch_size // shard_count; every shard yields as many batches.
+    """
     dataset = grain.MapDataset.source(source).batch(
         batch_size, drop_remainder=False, batch_fn=PaddedBatch(batch_size))
     count = len(dataset) if max_batches <= 0 else min(max_batches, len(dataset))
+    if shard_count == 1:
+        for i in range(count):
+            yield dataset[i]
+        return
+    local = batch_size // shard_count
+    pad = PaddedBatch(local)
     for i in range(count):
-        yield dataset[i]
+        start = i * batch_size + shard_index * local
+        examples = [source[j] for j in range(start, min(start + local, len(source)))]
+        if not examples:  # past the end: all padding (a zero, fully masked example)
+            examples = [{k: np.zeros_like(v) for k, v in source[0].items()}]
+        yield pad(examples)
 
 
-def train_iterator(config, source) -> grain.DatasetIterator:
-    """The config's infinite training iterator (checkpointable: get_state / set_state).
+def train_iterator(config, source, shard_index: int = 0,
+                   shard_count: int = 1) -> grain.DatasetIterator:
+    """The config's infinite training iterator (checkpointable: get_state / set_state); with
+    shard_count > 1, shard `shard_index`'s rows of each batch (see `train_dataset`).
 
     data.horizontal_flip mirrors the frames of the tasks whose examples are frames."""
     from jaxkart import tasks  # here: the tasks build on this module
@@ -554,4 +585,5 @@ def train_iterator(config, source) -> grain.DatasetIterator:
         source, batch_size=config.data.batch_size, seed=config.data.shuffle_seed,
         horizontal_flip=tasks.get(config.task).flips_frames and config.data.horizontal_flip,
         num_workers=config.data.num_workers,
-        prefetch_buffer_size=config.data.prefetch_buffer_size))
+        prefetch_buffer_size=config.data.prefetch_buffer_size, shard_index=shard_index,
+        shard_count=shard_count))

@@ -20,20 +20,26 @@ TENSORBOARD_DIR = "tensorboard"  # <workdir>/tensorboard/: `tensorboard --logdir
 
 
 class MetricsWriter:
-    """Appends records to a JSON-lines file, flushed after every write (safe to kill)."""
+    """Appends records to a JSON-lines file, flushed after every write (safe to kill).
 
-    def __init__(self, path: str | os.PathLike):
+    enabled=False: writes nothing (a training process other than process 0)."""
+
+    def __init__(self, path: str | os.PathLike, enabled: bool = True):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.enabled = enabled
+        if enabled:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def truncate_after(self, step: int) -> None:
         """Drops records of steps after `step` (written after the checkpoint a run resumes from)."""
-        if not self.path.exists():
+        if not self.enabled or not self.path.exists():
             return
         records = [r for r in read_metrics(self.path) if r["step"] <= step]
         fileio.write_lines(self.path, [json.dumps(record) for record in records])
 
     def write(self, step: int, scalars: Mapping[str, float]) -> None:
+        if not self.enabled:
+            return
         record = {"step": int(step)}
         record.update({k: _to_json_number(v) for k, v in scalars.items()})
         with open(self.path, "a") as f:

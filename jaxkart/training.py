@@ -9,6 +9,10 @@ compared by the config it came from). Batches are split over a 1-D device mesh o
 leading axis; the state is replicated. Per-step randomness is `fold_in(state.rng, state.step)`,
 so a resumed run draws the same dropout masks as an uninterrupted one.
 
+Several processes (`jaxkart.distributed`, started by train.py's flags) train as one: the mesh
+holds every process's devices, each reads its own rows of each global batch, all take every
+step and call every Orbax save; process 0 alone writes the run's other files.
+
 `train_and_evaluate` first completes the config it is given (`checkpoints.upgrade_config`), so
 everything after reads its fields directly.
 """
@@ -35,7 +39,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxkart import checkpoints, fileio, input_pipeline, models, tasks
+from jaxkart import checkpoints, distributed, fileio, input_pipeline, models, tasks
 from jaxkart import metrics as metrics_lib
 
 ACTION_NAMES = models.ACTION_NAMES
@@ -220,17 +224,33 @@ def evaluate(state: TrainState, task: Task, batches: Iterable[Mapping[str, np.nd
 # Building a run: devices, task, state.
 
 def make_mesh(num_devices: int = 0) -> Mesh:
-    """A 1-D ("data",) mesh over the first `num_devices` local devices (0: all)."""
+    """A 1-D ("data",) mesh over the first `num_devices` local devices (0: all); with several
+    processes, over those of every process, process by process (so process p's devices hold
+    the p-th block of rows of a batch)."""
     devices = jax.local_devices()
     if num_devices < 0 or num_devices > len(devices):
         raise ConfigError(f"num_devices={num_devices} but {len(devices)} local devices exist")
-    return Mesh(np.array(devices[:num_devices or len(devices)]), ("data",))
+    if jax.process_count() == 1:
+        return Mesh(np.array(devices[:num_devices or len(devices)]), ("data",))
+    by_process = [[d for d in jax.devices() if d.process_index == p]
+                  for p in range(jax.process_count())]
+    per_process = num_devices or min(len(d) for d in by_process)
+    if any(len(d) < per_process for d in by_process):
+        raise ConfigError(f"num_devices={num_devices} but a process has only "
+                          f"{min(len(d) for d in by_process)} devices")
+    return Mesh(np.array([d for local in by_process for d in local[:per_process]]), ("data",))
 
 
 def batch_putter(mesh: Mesh) -> Callable[[Mapping[str, np.ndarray]], dict[str, jax.Array]]:
-    """host batch -> global arrays split over the mesh on the leading (batch) axis."""
+    """host batch -> global arrays split over the mesh on the leading (batch) axis.
+
+    With several processes each passes its own rows (its shard, `input_pipeline.train_dataset`);
+    the global batch is theirs stacked in process order."""
     sharding = NamedSharding(mesh, PartitionSpec("data"))
-    return lambda batch: jax.device_put(dict(batch), sharding)
+    if jax.process_count() == 1:
+        return lambda batch: jax.device_put(dict(batch), sharding)
+    return lambda batch: {key: jax.make_array_from_process_local_data(sharding, value)
+                          for key, value in batch.items()}
 
 
 def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Task:
@@ -440,6 +460,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     if config.data.batch_size <= 0:
         raise ConfigError(f"data.batch_size must be positive, not {config.data.batch_size}")
     devices = len(jax.local_devices()) if config.num_devices == 0 else config.num_devices
+    devices *= jax.process_count()  # the mesh holds as many of every process's devices
     if config.data.batch_size % devices:
         raise ConfigError(f"data.batch_size={config.data.batch_size} does not split over "
                           f"{devices} devices: set --config.num_devices to a divisor")
@@ -513,12 +534,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     config = checkpoints.upgrade_config(config)  # every field there: the code reads them all
     validate_config(config)
     resume = checkpoints.check_workdir(workdir, config)
+    main = distributed.is_main()  # writes the run's files; the others compute alongside
+    processes = jax.process_count()
 
     # --- data, devices, model: all checked before the workdir is written -------------------
     # The data first (cheap): every episode's files, shapes and values (no NaN or inf), the
     # frames' shape against model.image_shape.
     splits = input_pipeline.create_splits(config)
     mesh = make_mesh(config.num_devices)
+    if (mesh.devices.size > 1 and config.model.conv_impl == "fast"
+            and not tasks.get(config.task).frozen_encoder(config)):
+        logging.warning(
+            "model.conv_impl=fast computes kernel gradients in a loop over batch chunks, which "
+            "XLA does not split over the %d devices (each gathers the whole batch's "
+            "activations): --config.model.conv_impl=xla splits them (the same parameters; "
+            "docs/scaling.md)", mesh.devices.size)
     put = batch_putter(mesh)
     task = make_task(config, mesh)
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -528,7 +558,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             create_train_state, config, task, load_init=False))
     else:
         state, encoder = create_train_state(config, task)
-    checkpoints.init_workdir(workdir, config)
+    distributed.barrier("jaxkart: workdir checked")  # by all, before process 0 writes it
+    if main:
+        checkpoints.init_workdir(workdir, config)
+    distributed.barrier("jaxkart: workdir written")
 
     # --- resume ----------------------------------------------------------------------------
     ckpt = checkpoints.Checkpoints(workdir, config.train.keep_checkpoints)
@@ -539,8 +572,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         state, encoder = TrainState(**restored["state"]), restored["encoder"]
         best_val_loss = min(best_val_loss, progress.get("best_val_loss", math.inf))
         logging.info("resumed from step %d of %s", int(state.step), workdir)
-    else:
+    elif processes == 1:
         state = jax.device_put(state, replicated)
+    else:  # the frozen encoder too (saved with the state); put from host memory: a device
+        # array put onto other processes' devices makes arrays Orbax cannot save (jax 0.10.2)
+        state, encoder = jax.device_put(jax.device_get((state, encoder)), replicated)
 
     # --- data --------------------------------------------------------------------------------
     if encoder is not None:  # the same splits, reading cached embeddings instead of images
@@ -551,23 +587,38 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             cache_dir = str(workdir / "embeddings")
         else:  # a directory shared by runs: one subdirectory per encoder
             cache_dir = str(Path(config.embedding_cache) / _fingerprint(encoder)[:16])
-        embeddings = compute_embeddings(episodes, encoder, config.model, cache_dir=cache_dir,
-                                        progress=config.train.progress_bar)
+        # Several processes: each on its own device (a global array would need them all); a
+        # cache on disk is written by process 0, then read by the others.
+        own = encoder if processes == 1 else jax.device_get(encoder)
+        if main or cache_dir is None:
+            embeddings = compute_embeddings(episodes, own, config.model, cache_dir=cache_dir,
+                                            progress=config.train.progress_bar and main)
+        distributed.barrier("jaxkart: embeddings cached")
+        if not main and cache_dir is not None:  # all there now: this reads none
+            embeddings = compute_embeddings(episodes, own, config.model, cache_dir=cache_dir)
         splits = input_pipeline.create_splits(config, embeddings)
     logging.info("%d training / %d validation episodes, %d / %d examples",
                  len(splits.train_episodes), len(splits.val_episodes),
                  len(splits.train), len(splits.val))
-    train_iter = input_pipeline.train_iterator(config, splits.train)
+    # each process its own rows of every batch (one process: all of them)
+    shard = {} if processes == 1 else dict(shard_index=jax.process_index(),
+                                           shard_count=processes)
+    train_iter = input_pipeline.train_iterator(config, splits.train, **shard)
     if data_state is not None:
         train_iter.set_state(data_state)
-    writer = metrics_lib.MetricsWriter(workdir / metrics_lib.METRICS_FILE)
+    writer = metrics_lib.MetricsWriter(workdir / metrics_lib.METRICS_FILE, enabled=main)
     start_step = int(state.step)
     writer.truncate_after(start_step)
+
+    def redraw():  # the plots are a function of metrics.jsonl
+        if main:
+            metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
+            metrics_lib.write_tensorboard(writer.path, workdir / metrics_lib.TENSORBOARD_DIR)
 
     # --- train -----------------------------------------------------------------------------
     total = config.train.steps
     bar = None
-    if config.train.progress_bar:
+    if config.train.progress_bar and main:
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=start_step, desc=config.task, dynamic_ncols=True)
@@ -598,7 +649,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 elapsed = max(time.perf_counter() - interval_start, 1e-9)
                 record = {f"train/{k}": v for k, v in means.items() if k != "learning_rate"}
                 record["perf/learning_rate"] = means["learning_rate"]
-                if timed_steps:
+                if timed_steps:  # every process's timesteps (its own rows of each batch)
+                    timesteps = distributed.sum_over_processes(timesteps)
                     record["perf/timesteps_per_s"] = timesteps / elapsed
                     record["perf/steps_per_s"] = timed_steps / elapsed
                 writer.write(step, record)
@@ -612,7 +664,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 guard.check_steps()
                 val = evaluate(state, task, input_pipeline.eval_batches(
                     splits.val, batch_size=config.data.batch_size,
-                    max_batches=config.train.max_eval_batches), put)
+                    max_batches=config.train.max_eval_batches, **shard), put)
                 val_metrics = {f"val/{k}": v for k, v in val.items()}
                 writer.write(step, val_metrics)
                 guard.check_val(step, val["loss"])
@@ -622,14 +674,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     ckpt.save_best(step, inference_variables(state, encoder), config,
                                    val["loss"])
                     guard.saved()
-                metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
-                metrics_lib.write_tensorboard(writer.path, workdir / metrics_lib.TENSORBOARD_DIR)
+                redraw()
                 if bar is not None:
                     bar.write(f"step {step}: val/loss {val['loss']:.5f} (best {best_val_loss:.5f})")
                 interval_start = time.perf_counter()  # keep validation out of throughput
             elif config.train.plot_every and step % config.train.plot_every == 0:
-                metrics_lib.plot_learning_curves(writer.path, workdir / metrics_lib.PLOT_FILE)
-                metrics_lib.write_tensorboard(writer.path, workdir / metrics_lib.TENSORBOARD_DIR)
+                redraw()
 
             if step % config.train.checkpoint_every == 0 or step == total:
                 guard.check_steps()

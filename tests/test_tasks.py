@@ -272,7 +272,13 @@ def test_a_real_checkpoint_with_fields_missing_from_its_config_loads_and_compute
     old_config, old_variables = checkpoints.load_for_inference(copy, "best")
     assert old_config.model.conv_impl == "xla" and old_config.model.attention_block == 0
     changed = {k for k, v in _flat(old_config).items() if _flat(config).get(k) != v}
-    assert changed == {"model.conv_impl", "model.attention_block"}
+    # The two old meanings, and the deleted data fields the shipped model had set otherwise
+    # than the default (they come back as the default: the data is not the model's concern).
+    defaults = _flat(default.get_config())
+    expected = {"model.conv_impl", "model.attention_block"} | {
+        f"data.{f}" for f in ("top_fraction", "upweight", "upweight_fraction", "action_labels")
+        if _flat(config)[f"data.{f}"] != defaults[f"data.{f}"]}
+    assert changed == expected
     jax.tree.map(np.testing.assert_array_equal, old_variables, variables)
     batch = random_batch(config.model.copy_and_resolve_references(), 1, 5)
     batch["images"] = np.random.default_rng(1).integers(

@@ -254,7 +254,9 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
                 f"{out} holds an evaluation with a different protocol ({changes}); rerun with "
                 f"that protocol to continue it, or use another --out")
         record["controllers"] = dict(old.get("controllers", {}))
-    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+    elif out.exists() and (not out.is_dir() or any(
+            not (p.name.startswith(".") and ".tmp" in p.name) for p in out.iterdir())):
+        # (a shard starting beside another sees the other's evaluation.json being written)
         raise EvaluationError(f"--out {out} exists and holds no {PROTOCOL_FILE} (not an "
                               f"evaluation); refusing to write into it: use another --out")
     for spec in specs:
