@@ -166,3 +166,9 @@ def dt_workdir(tmp_path_factory):
                         max_eval_batches=1)
     training.train_and_evaluate(config, base / "dt")
     return base / "dt"
+
+
+@pytest.fixture(scope="module")
+def module_jax_cache(tmp_path_factory):
+    """A persistent XLA compilation cache of one test module's own (its subprocesses share it)."""
+    return tmp_path_factory.mktemp("jax_cache")

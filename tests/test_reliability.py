@@ -62,11 +62,9 @@ JAX_CACHE: Path | None = None  # the subprocesses' persistent compilation cache 
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _jax_cache(tmp_path_factory):
+def _jax_cache(module_jax_cache):
     global JAX_CACHE
-    JAX_CACHE = tmp_path_factory.mktemp("jax_cache")
-    yield
-    JAX_CACHE = None
+    JAX_CACHE = module_jax_cache
 
 
 def _env() -> dict:
