@@ -495,15 +495,17 @@ def test_evaluate_py_garbage_evaluation_json_is_named(tmp_path):
 
 # --- collect.py: flags, configs, stores (B5, B7, B8 and the weak rows) ------------------------------
 
-SCHEDULE = ("[dict(controller='coach', drift=True, noise_level=0.0, episodes=4), "
-            "dict(controller='coach', drift=False, noise_level=1.0, episodes=4), "
-            "dict(controller='ai', episodes=4), "
-            "dict(controller='coach', drift=True, noise_level=0.5, episodes=4)]")
-EPISODES = 16
+# Enough episodes that the job still has work left at its fifth kill (16 were sometimes all
+# done by then on a quiet machine).
+SCHEDULE = ("[dict(controller='coach', drift=True, noise_level=0.0, episodes=6), "
+            "dict(controller='coach', drift=False, noise_level=1.0, episodes=6), "
+            "dict(controller='ai', episodes=6), "
+            "dict(controller='coach', drift=True, noise_level=0.5, episodes=6)]")
+EPISODES = 24
 
 
 def collect_config(tmp_path: Path, store: Path, max_steps: int = 60) -> Path:
-    """A 16-episode unrendered collection config file (config flags cannot set lists)."""
+    """A 24-episode unrendered collection config file (config flags cannot set lists)."""
     path = tmp_path / f"collect_{max_steps}.py"
     path.write_text("from configs import collect_small\n"
                     "def get_config():\n"
@@ -519,7 +521,7 @@ def collect_config(tmp_path: Path, store: Path, max_steps: int = 60) -> Path:
 
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory):
-    """(the store of an uninterrupted 16-episode collection, its config file)."""
+    """(the store of an uninterrupted 24-episode collection, its config file)."""
     base = tmp_path_factory.mktemp("collected")
     config = collect_config(base, base / "store")
     proc = run("collect.py", "--config", config, timeout=600)
