@@ -370,8 +370,9 @@ def collect(config, shard: tuple[int, int] = (0, 1)) -> dict:
     store = Path(config.store)
     _check_schedule(store, config, specs)
     mine = [s for s in specs if s.index % count == index]
-    removed = episode_store.remove_partial_episodes(
-        store, None if count == 1 else [episode_store.episode_name(s.index) for s in mine])
+    # A shard touches only its own episodes' partial writes (other shards may be writing).
+    own = None if count == 1 else [episode_store.episode_name(s.index) for s in mine]
+    removed = episode_store.remove_partial_episodes(store, own)
     done = set(episode_store.finished_episode_names(store))
     todo = [s for s in mine if episode_store.episode_name(s.index) not in done]
     workers_count = int(config.workers) or os.cpu_count() or 1
@@ -398,9 +399,8 @@ def collect(config, shard: tuple[int, int] = (0, 1)) -> dict:
             [f"episode {s.index}" for s in todo], workers=workers_count,
             initializer=_worker_init, initargs=(_race_settings(config),), bar=bar,
             on_result=finished, on_error=bar.write)
-    finally:  # left by workers that died
-        episode_store.remove_partial_episodes(
-            store, None if count == 1 else [episode_store.episode_name(s.index) for s in mine])
+    finally:
+        episode_store.remove_partial_episodes(store, own)  # left by workers that died
         bar.close()
     frames = sum(done_steps)
     elapsed = time.monotonic() - start
