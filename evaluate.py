@@ -19,7 +19,9 @@ _CONTROLLERS = flags.DEFINE_list(
 _OUT = flags.DEFINE_string("out", None, "Output directory (created; rerun to resume).")
 _RUNS = flags.DEFINE_integer("runs", 20, "Runs per controller; run r uses seed base_seed + r.")
 _TRACK = flags.DEFINE_string("track", "lighthouse", "Track.")
-_MAX_STEPS = flags.DEFINE_integer("max_steps", 850, "Time limit in steps (paper: 850).")
+_MAX_STEPS = flags.DEFINE_integer(
+    "max_steps", None, "Time limit in steps (default: the track's, 850 steps per 880 m of its "
+    "laps, so lighthouse gets the paper's 850).")
 _TARGET_RETURN = flags.DEFINE_float("target_return", 500.0,
                                     "The DT's first return-to-go (paper: 500).")
 _PERTURB = flags.DEFINE_boolean(

@@ -52,6 +52,12 @@ def get_config(arg=None):
     config.data.action_labels = "executed"  # DT/BC targets on closed-loop episodes that hold
     # the coach's labels: "executed" (what was done), "expert" (the coach's actions, DAgger) or
     # "expert_steer" (the coach's steer, the rest as executed); coach episodes: their actions
+    config.data.advantage_horizon = 0.0  # > 0 (metres): weight each training step's loss by
+    # exp(A / advantage_beta), at most advantage_max_weight, where A is how many steps sooner
+    # than the training data's median at the same track position it covered the next
+    # `advantage_horizon` metres (segment-level self-imitation; 0: every step weighs 1)
+    config.data.advantage_beta = 2.0  # steps: the temperature of those weights
+    config.data.advantage_max_weight = 20.0  # the largest weight (before the mean is scaled to 1)
     config.data.shuffle_seed = 0  # seed of the training order (reshuffled every epoch)
     config.data.window = "sliding"  # "episode": whole episodes padded to model.context_length;
     # "sliding": every K = model.context_length step window (the original DT's)

@@ -177,30 +177,43 @@ class ExplorationActor(Actor):
     per episode from its seed, U(0, 1)^2 * max_sigma (as the coach's noise levels), so a batch
     of episodes spans gentle to wild; a rerun is the same episode. The wrapped actor observes
     the executed (noisy) action, so a DT's context holds what was really done.
+
+    min_scale < 1 also scales the actor's steer by a factor drawn per episode, U(min_scale, 1)
+    (before the noise): softer steering all lap long, a whole family of drivers around the
+    actor's own, which correlated noise alone does not reach.
     """
 
-    def __init__(self, actor: Actor, max_sigma: float, theta: float = 0.1):
-        if max_sigma < 0 or not 0.0 < theta <= 1.0:
-            raise ValueError(f"exploration needs max_sigma >= 0 and theta in (0, 1], not "
-                             f"{max_sigma}, {theta}")
+    def __init__(self, actor: Actor, max_sigma: float, theta: float = 0.1,
+                 min_scale: float = 1.0):
+        if max_sigma < 0 or not 0.0 < theta <= 1.0 or not 0.0 < min_scale <= 1.0:
+            raise ValueError(f"exploration needs max_sigma >= 0, theta in (0, 1] and min_scale "
+                             f"in (0, 1], not {max_sigma}, {theta}, {min_scale}")
         self.actor, self.max_sigma, self.theta = actor, float(max_sigma), float(theta)
+        self.min_scale = float(min_scale)
         self.name = actor.name
         self.env_controller = actor.env_controller
-        self.sigma, self._x, self.rng = 0.0, 0.0, np.random.default_rng(0)
+        self.sigma, self.scale, self._x = 0.0, 1.0, 0.0
+        self.rng = np.random.default_rng(0)
 
     def reset(self, seed, target_return=None):
         self.rng = np.random.default_rng([int(seed), 0xE4910])
         self.sigma = float(self.rng.uniform() ** 2 * self.max_sigma)
+        # Its own generator, so the noise of a seed stays what it was before scales existed.
+        self.scale = (1.0 if self.min_scale == 1.0 else float(
+            np.random.default_rng([int(seed), 0x5CA1E]).uniform(self.min_scale, 1.0)))
         self._x = 0.0
         self.actor.reset(seed, target_return)
 
     def act(self, obs, info):
         action = self.actor.act(obs, info)
-        if action is None or self.sigma == 0.0:
+        if action is None or (self.sigma == 0.0 and self.scale == 1.0):
             return action
-        decay = 1.0 - self.theta
-        self._x = decay * self._x + self.sigma * np.sqrt(1.0 - decay ** 2) * self.rng.normal()
-        return dict(action, steer=float(np.clip(float(action["steer"]) + self._x, -1.0, 1.0)))
+        steer = float(action["steer"]) * self.scale
+        if self.sigma > 0.0:
+            decay = 1.0 - self.theta
+            self._x = decay * self._x + self.sigma * np.sqrt(1.0 - decay ** 2) * self.rng.normal()
+            steer += self._x
+        return dict(action, steer=float(np.clip(steer, -1.0, 1.0)))
 
     def observe(self, executed, reward):
         self.actor.observe(executed, reward)
@@ -210,7 +223,8 @@ class ExplorationActor(Actor):
 
     def describe(self):
         return {**self.actor.describe(), "steer_noise": self.sigma,
-                "steer_noise_max": self.max_sigma}
+                "steer_noise_max": self.max_sigma, "steer_scale": self.scale,
+                "steer_scale_min": self.min_scale}
 
 
 class ExpertLabels(Actor):

@@ -45,6 +45,7 @@ class EpisodeSpec:
     perturb_max_steps: int = 0  # a random start perturbation of 1 to this many steps (0: none)
     round: int = 0  # the closed-loop round that collected it (bookkeeping)
     steer_noise: float = 0.0  # exploration: the learner's correlated steer noise, max sigma
+    steer_scale_min: float = 1.0  # exploration: the learner's steer times U(this, 1) per episode
 
 
 CONTROLLERS = ("coach", "ai", "learner")
@@ -58,8 +59,9 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes),
-    perturb_max_steps=15, round=1, steer_noise=0.3 (optional exploration: the learner's
-    correlated steer noise), episodes=N). Every step of a learner episode stores the coach's
+    perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
+    exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
+    episode), episodes=N). Every step of a learner episode stores the coach's
     action as a label ("expert_actions") and whether the coach acted ("expert_acted").
     """
     specs = []
@@ -83,9 +85,13 @@ def expand_schedule(config) -> list[EpisodeSpec]:
             extra = dict(learner=learner, beta=beta,
                          perturb_max_steps=int(group.get("perturb_max_steps", 0)),
                          round=int(group.get("round", 0)),
-                         steer_noise=float(group.get("steer_noise", 0.0)))
+                         steer_noise=float(group.get("steer_noise", 0.0)),
+                         steer_scale_min=float(group.get("steer_scale_min", 1.0)))
             if extra["steer_noise"] < 0:
                 raise ValueError(f"steer_noise must be >= 0, not {extra['steer_noise']}")
+            if not 0.0 < extra["steer_scale_min"] <= 1.0:
+                raise ValueError(f"steer_scale_min must be in (0, 1], not "
+                                 f"{extra['steer_scale_min']}")
         targets = list(group.get("target_returns", [])) or [None]
         for i in range(int(group["episodes"])):
             index = len(specs)
@@ -101,7 +107,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
-                            "steer_noise")}
+                            "steer_noise", "steer_scale_min")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -150,8 +156,9 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
     if spec.controller == "coach":
         return coach
     learner = _learner(spec.learner)
-    if spec.steer_noise > 0:
-        learner = actors.ExplorationActor(learner, spec.steer_noise)
+    if spec.steer_noise > 0 or spec.steer_scale_min < 1:
+        learner = actors.ExplorationActor(learner, spec.steer_noise,
+                                          min_scale=spec.steer_scale_min)
     return actors.MixtureActor(coach, learner, beta=spec.beta)
 
 

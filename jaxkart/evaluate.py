@@ -20,6 +20,7 @@ rebuilds the summary from all finished runs. A different protocol is refused.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -43,13 +44,14 @@ from jaxkart.evaluation.protocol import (
     EvaluationError,
     Protocol,
     parse_controllers,
+    time_limit,
 )
 from jaxkart.evaluation.report import write_results
 from jaxkart.workers import MAX_ATTEMPTS
 
 
 def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
-             max_steps: int = 850, target_return: float = 500.0, perturb: bool = True,
+             max_steps: int | None = None, target_return: float = 500.0, perturb: bool = True,
              perturb_max_steps: int = 15, base_seed: int = 1234, laps: int = 1,
              difficulty: int = 0, workers: int = 0, video: str | None = None,
              quiet: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
@@ -58,6 +60,7 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
 
     Resumable: finished runs in `out` are kept and not rerun. Raises EvaluationError (nothing
     written) for an unknown controller or track, a bad checkpoint, or a different protocol.
+    max_steps: the time limit; None: the track's (`protocol.time_limit`: 850 on lighthouse).
     video: None, "mp4" or "gif" (run 0 of each controller).
     shard (i, n): play only this machine's share of the runs (run k of controller c, the
     unperturbed lap counting as run `runs`, belongs to shard (c * (runs + 1) + k) % n), so n
@@ -68,7 +71,7 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
 
     if runs < 1:
         raise EvaluationError(f"--runs must be at least 1, not {runs}")
-    if max_steps < 1 or perturb_max_steps < 1:
+    if (max_steps is not None and max_steps < 1) or perturb_max_steps < 1:
         raise EvaluationError("--max_steps and --perturb_max_steps must be at least 1")
     if video not in (None, "mp4", "gif"):
         raise EvaluationError(f"video format must be mp4 or gif, not {video!r}")
@@ -86,12 +89,23 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
         raise EvaluationError(f"--shard must be i/n with 0 <= i < n, not {index}/{count}")
     if not math.isfinite(float(target_return)):
         raise EvaluationError(f"--target_return must be a finite number, not {target_return}")
+    specs = parse_controllers(controllers)
+    length = None  # metres of one lap, read from the game where something needs it
+    if max_steps is None or any(s.target_per_metre is not None for s in specs):
+        from jaxkart.collect import track_length
+
+        check_track(track)
+        length = track_length(track)
+    if max_steps is None:
+        max_steps = time_limit(length, laps)
+    specs = [dataclasses.replace(s, target_return=round(s.target_per_metre * length * int(laps),
+                                                        1))
+             if s.target_per_metre is not None else s for s in specs]
     protocol = Protocol(track=track, laps=int(laps), difficulty=int(difficulty),
                         max_steps=int(max_steps), target_return=float(target_return),
                         perturb=bool(perturb), perturb_max_steps=int(perturb_max_steps),
                         base_seed=int(base_seed))
     out = Path(out)
-    specs = parse_controllers(controllers)
     check_track(track)
     specs = check_controllers(specs, protocol)
     record = check_out_dir(out, protocol, specs)

@@ -10,6 +10,8 @@ An experiment file defines `stages()`, a list of dicts:
     dict(name=..., run="collect", config="configs/...py[:arg]")
     dict(name=..., run="train", config="configs/...py[:arg]", workdir="runs/...")
     dict(name=..., run="evaluate", args=[...evaluate.py flags...])
+    dict(name=..., run="report", module="jaxkart.<module>", args=[...])  (python -m; it
+        reads what earlier stages wrote, so it reruns every time)
 Each stage runs the project's own command (collect.py, train.py, evaluate.py) in a child
 process; each of those resumes where it stopped, so rerunning the experiment after a kill
 continues it, and a finished stage costs only its check. The first failing stage stops the
@@ -34,7 +36,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPTS = {"collect": "collect.py", "train": "train.py", "evaluate": "evaluate.py"}
+SCRIPTS = {"collect": "collect.py", "train": "train.py", "evaluate": "evaluate.py",
+           "report": "-m"}
 
 
 class ExperimentError(ValueError):
@@ -64,7 +67,7 @@ def load_stages(path: str | Path) -> list[dict]:
             raise ExperimentError(f"{path}: stage {name}: run must be one of "
                                   f"{', '.join(SCRIPTS)}, not {run!r}")
         needed = {"collect": ("config",), "train": ("config", "workdir"),
-                  "evaluate": ("args",)}[run]
+                  "evaluate": ("args",), "report": ("module",)}[run]
         for key in needed:
             if key not in stage:
                 raise ExperimentError(f"{path}: stage {name} ({run}) needs {key!r}")
@@ -74,6 +77,11 @@ def load_stages(path: str | Path) -> list[dict]:
 def command(stage: dict, python: str = sys.executable) -> list[str]:
     """The command line of one stage (run from the repository root)."""
     script = [python, SCRIPTS[stage["run"]]]
+    if stage["run"] == "report":
+        if not str(stage["module"]).startswith("jaxkart."):
+            raise ExperimentError(f"stage {stage['name']}: a report runs a jaxkart module, not "
+                                  f"{stage['module']!r}")
+        return script + [stage["module"], *stage.get("args", [])]
     if stage["run"] == "collect":
         return script + ["--config", stage["config"], *stage.get("args", [])]
     if stage["run"] == "train":

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxkart import game_clock
+from jaxkart import determinism, game_clock
 
 DEBIAN_ASSETS = Path("/usr/share/games/supertuxkart/data")
 ASSETS_VERSION = "1.4"  # pysupertuxkart2 0.4.0 is built on SuperTuxKart 1.4
@@ -160,6 +160,7 @@ def init_game(render: bool, width: int, height: int) -> None:
             # turn it on: no stalls, ~6 ms of CPU per frame, ten times softpipe's speed.
             os.environ.setdefault("MESA_EXTENSION_OVERRIDE", "-GL_EXT_texture_filter_anisotropic")
             os.environ.setdefault("XDG_RUNTIME_DIR", _runtime_dir())
+            determinism.pin_renderer()  # the same frames with or without AVX-512
             config = pystk2.GraphicsConfig.ld()
             config.screen_width, config.screen_height = width, height
         else:

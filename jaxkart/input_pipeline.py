@@ -249,7 +249,8 @@ class SequenceSource(_LazyEpisodes):
     def __init__(self, episodes: Sequence[EpisodeRef], windows: Sequence[tuple[int, int, int]],
                  length: int, pad_side: str = "right",
                  embeddings: Mapping[str, np.ndarray] | str | None = None,
-                 action_labels: str = "executed"):
+                 action_labels: str = "executed",
+                 weights: Mapping[str, np.ndarray] | None = None):
         super().__init__(episodes)
         if pad_side not in ("left", "right"):
             raise DataError(f"data.pad_side must be left or right, not {pad_side!r}")
@@ -261,11 +262,12 @@ class SequenceSource(_LazyEpisodes):
         self.pad_side = pad_side
         self.embeddings = embeddings
         self.action_labels = action_labels
+        self.weights = weights
 
     def __getstate__(self):
         return {"episodes": self.episodes, "windows": self.windows, "length": self.length,
                 "pad_side": self.pad_side, "embeddings": self.embeddings,
-                "action_labels": self.action_labels}
+                "action_labels": self.action_labels, "weights": self.weights}
 
     def __setstate__(self, state):
         self.__init__(**state)
@@ -304,6 +306,9 @@ class SequenceSource(_LazyEpisodes):
             example[key] = padded(episode.array(key)[start:stop], np.float32)
         example["timesteps"] = padded(np.arange(start, stop, dtype=np.int32), np.int32)
         example["mask"] = padded(np.ones(steps, bool), bool)
+        if self.weights is not None:  # per-step loss weights; 0 under the padding
+            example["loss_weights"] = padded(
+                self.weights[self.episodes[index].key][start:stop], np.float32)
         if self.action_labels != "executed":
             example["target_actions"] = padded(
                 target_actions(episode, start, stop, self.action_labels), np.float32)
@@ -441,6 +446,44 @@ def upweighted_windows(episodes: Sequence[EpisodeRef], windows: Sequence[tuple[i
     return list(windows) + extra * (weight - 1)
 
 
+def advantage_weights(episodes: Sequence[EpisodeRef], horizon: float, beta: float,
+                      max_weight: float, bin_size: float = 5.0) -> dict[str, np.ndarray]:
+    """Per-step loss weights, {EpisodeRef.key: float32 [steps]}, mean 1 over all the steps.
+
+    A step's advantage A is how many steps sooner than the median of `episodes` at the same
+    track position (bins of `bin_size` metres) it covered the next `horizon` metres (up to the
+    finish); its weight is exp(A / beta), at most `max_weight`. A step whose episode never
+    covered those metres (it did not finish) weighs 0. So among steps taken at one place, those
+    followed by the fastest driving count most: the best pieces of every lap, whoever drove it.
+    """
+    if horizon <= 0 or beta <= 0 or max_weight <= 0:
+        raise DataError(f"data.advantage_horizon, advantage_beta and advantage_max_weight must "
+                        f"be > 0, not {horizon!r}, {beta!r}, {max_weight!r}")
+    progress = {e.key: np.cumsum(np.asarray(episode_store.Episode.open(e.path).rewards,
+                                            np.float64) + 1.0) for e in episodes}
+    finish = max(float(p[-1]) for p in progress.values()) - 0.5  # metres: reached when finished
+    times, bins = {}, {}
+    for key, p in progress.items():
+        start = np.concatenate([[0.0], p[:-1]])
+        reached = np.searchsorted(p, np.minimum(start + horizon, finish))
+        steps = np.arange(len(p))
+        times[key] = np.where(reached < len(p), reached - steps + 1, np.inf)
+        bins[key] = (start // bin_size).astype(np.int64)
+    all_bins, all_times = np.concatenate(list(bins.values())), np.concatenate(list(times.values()))
+    finite = np.isfinite(all_times)
+    median = np.full(int(all_bins.max()) + 1, np.inf)
+    for b in np.unique(all_bins[finite]):
+        median[b] = np.median(all_times[finite & (all_bins == b)])
+    weights = {}
+    for key in progress:
+        advantage = median[bins[key]] - times[key]  # -inf where this episode never got there
+        weights[key] = np.minimum(np.exp(np.minimum(advantage / beta, 50.0)), max_weight)
+    mean = float(np.mean(np.concatenate(list(weights.values()))))
+    if mean <= 0:
+        raise DataError("no training step covered data.advantage_horizon metres: lower it")
+    return {key: (w / mean).astype(np.float32) for key, w in weights.items()}
+
+
 def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
     """The config's episodes (data.store, data.episode_filter) split by data.split_seed.
 
@@ -504,9 +547,14 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
     if max_steps > config.model.max_timestep:
         raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")
-    make = lambda episodes, windows: SequenceSource(  # noqa: E731
-        episodes, windows, length, config.data.pad_side, embeddings, config.data.action_labels)
-    return Splits(make(train_episodes, train_windows), make(val_episodes, val_windows),
+    make = lambda episodes, windows, weights=None: SequenceSource(  # noqa: E731
+        episodes, windows, length, config.data.pad_side, embeddings, config.data.action_labels,
+        weights)
+    weights = None
+    if config.data.advantage_horizon > 0:  # training steps only: validation stays unweighted
+        weights = advantage_weights(train_episodes, config.data.advantage_horizon,
+                                    config.data.advantage_beta, config.data.advantage_max_weight)
+    return Splits(make(train_episodes, train_windows, weights), make(val_episodes, val_windows),
                   train_episodes, val_episodes)
 
 

@@ -34,20 +34,6 @@ from jaxkart import models
 
 _ACTION_INDEX = {name: i for i, name in enumerate(models.ACTION_NAMES)}
 
-# XLA CPU flags for a process that runs the policy next to the game: a single-threaded runtime.
-# One action is a few hundred small ops, for which Eigen's thread pool costs more than it saves,
-# and the game needs the other core. Set them in XLA_FLAGS before JAX starts
-# (`with_policy_xla_flags`); evaluate.py does so for its workers.
-POLICY_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-
-
-def with_policy_xla_flags(xla_flags: str | None) -> str:
-    """`xla_flags` (an XLA_FLAGS value) with POLICY_XLA_FLAGS appended unless already there."""
-    xla_flags = (xla_flags or "").strip()
-    if POLICY_XLA_FLAGS in xla_flags:
-        return xla_flags
-    return f"{xla_flags} {POLICY_XLA_FLAGS}".strip()
-
 
 def _model_config(config):
     """The model's ConfigDict from a full experiment config (config.model) or a model config."""

@@ -44,7 +44,8 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
                  predict: Iterable[str]) -> tuple[dict[str, jax.Array], jax.Array]:
     """Masked sums of the per-step losses of the predicted actions, and the number of steps.
 
-    outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T].
+    outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T], and
+    optionally batch["loss_weights"] [B, T] (then the count is the sum of the weights).
     MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
     """
     mask = batch["mask"].astype(bool)
@@ -59,6 +60,11 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
                                                             actions[..., 3]),
     }
     # where, not multiply: whatever the model computes under the mask (even inf) adds nothing.
+    if "loss_weights" in batch:  # data.advantage_horizon: a weighted mean over the steps
+        weights = jnp.where(mask, batch["loss_weights"].astype(jnp.float32), 0.0)
+        sums = {name: jnp.sum(jnp.where(mask, weights * per_step[name](), 0.0))
+                for name in predict}
+        return sums, jnp.sum(weights)
     sums = {name: jnp.sum(jnp.where(mask, per_step[name](), 0.0)) for name in predict}
     return sums, jnp.sum(mask.astype(jnp.float32))
 

@@ -17,11 +17,14 @@ from __future__ import annotations
 
 import ctypes
 import multiprocessing as mp
+import os
 import queue
 import signal
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+
+from jaxkart import determinism
 
 MAX_ATTEMPTS = 3  # per task, counting game crashes
 
@@ -85,6 +88,9 @@ def run_tasks(fn, tasks: list, labels: list[str], *, workers: int, initializer=N
     failed `max_attempts` times. `on_result(task, result)` runs in the main process for each
     finished task, `on_error(line)` for each retried failure; `bar`, a tqdm bar, is advanced per
     task and shows the steps per second that workers `report`."""
+    # Workers run a policy single-threaded next to their game, at the pinned instruction set
+    # (spawned children read XLA_FLAGS when they start JAX).
+    os.environ["XLA_FLAGS"] = determinism.with_policy_xla_flags(os.environ.get("XLA_FLAGS"))
     context = mp.get_context("spawn")
     progress = context.Queue()
     attempts = [0] * len(tasks)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxkart import malloc, policy
+from jaxkart import determinism, malloc
 from jaxkart.bench import report, settings, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,7 +104,7 @@ def test_short_mode_runs_every_part_and_writes_complete_json(tmp_path):
     assert report.check_complete(result) == []
     assert set(report.PARTS) <= set(result)
     assert result["torch"]["trained"]["framework"] == "pytorch"
-    assert result["policy"]["xla_flags"].endswith(policy.POLICY_XLA_FLAGS)
+    assert result["policy"]["xla_flags"].endswith(determinism.POLICY_XLA_FLAGS)
     for mode in ("trained", "frozen"):
         assert result["derived"]["jax_over_torch"][mode] > 0
     assert "| train step |" in proc.stdout and "| game over whole laps |" in proc.stdout

@@ -116,6 +116,21 @@ def test_exploration_noise_is_correlated_seeded_and_seen_by_the_actor():
     assert list(plain.arrays["actions"][:, 0]) == [0.25] * 50
     with pytest.raises(ValueError, match="max_sigma"):
         actors.ExplorationActor(Constant(0, "l"), -0.1)
+    # A steer scale per episode: the actor's steer times U(min_scale, 1), fixed by the seed,
+    # and the noise of a seed the same with or without it.
+    scaled = {}
+    for seed in (3, 3, 4, 5):
+        explorer = actors.ExplorationActor(Constant(0.5, "l"), 0.0, min_scale=0.4)
+        result = rollout.run_episode(FakeEnv(20), explorer, seed=seed, record=True)
+        assert 0.4 <= explorer.scale < 1.0 and explorer.describe()["steer_scale"] == explorer.scale
+        np.testing.assert_allclose(result.arrays["actions"][:, 0], 0.5 * explorer.scale)
+        scaled.setdefault(seed, []).append(explorer.scale)
+    assert scaled[3][0] == scaled[3][1] and len({scaled[3][0], scaled[4][0], scaled[5][0]}) == 3
+    noisy = actors.ExplorationActor(Constant(0.0, "l"), 0.5, min_scale=0.4)
+    noisy_steer = rollout.run_episode(FakeEnv(600), noisy, seed=3, record=True).arrays["actions"]
+    np.testing.assert_array_equal(noisy_steer[:, 0], steers[3][0])
+    with pytest.raises(ValueError, match="min_scale"):
+        actors.ExplorationActor(Constant(0, "l"), 0.1, min_scale=0.0)
 
 
 def test_episode_loop_aligns_steps_and_applies_the_perturbation():
@@ -148,6 +163,8 @@ def test_schedule_learner_groups_and_their_record():
     assert [s.target_return for s in specs[1:]] == [280.0, 300.0, 280.0]
     assert specs[1].beta == 0.25 and specs[1].round == 2 and specs[1].perturb_max_steps == 15
     assert specs[1].steer_noise == 0.3 and specs[0].steer_noise == 0.0
+    assert specs[1].steer_scale_min == 1.0 and "steer_scale_min" not in collect.spec_record(
+        specs[1])  # at its default: left out of the record, as older stores were written
     # A coach episode's record has no closed-loop fields (older stores still match).
     assert set(collect.spec_record(specs[0])) == {"index", "controller", "drift", "noise_level",
                                                   "seed"}
@@ -158,7 +175,9 @@ def test_schedule_learner_groups_and_their_record():
                        (dict(controller="learner", learner="planner:x", beta=2, episodes=1),
                         "beta"),
                        (dict(controller="learner", learner="planner:x", steer_noise=-1,
-                             episodes=1), "steer_noise")):
+                             episodes=1), "steer_noise"),
+                       (dict(controller="learner", learner="planner:x", steer_scale_min=0,
+                             episodes=1), "steer_scale_min")):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match=match):
             collect.expand_schedule(Config)

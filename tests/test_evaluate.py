@@ -145,7 +145,13 @@ def test_parse_controllers():
     assert (both.target_return, both.drift_threshold) == (300.0, -1.0)
     assert (swapped.which, swapped.target_return, swapped.drift_threshold) == ("latest", 300, -1)
     assert both.describe()["drift_threshold"] == -1.0 and "drift_threshold" not in own.describe()
-    for bad, message in (("dt:runs/full#target=abc", "target=<a number>"),
+    # A target per metre of lap, for a model of many tracks (evaluate resolves it per track).
+    per = parse_controller("dt:runs/full#target_per_metre=0.33")
+    assert (per.name, per.target_per_metre, per.target_return) == (
+        "dt:full#target_per_metre=0.33", 0.33, None)
+    assert per.describe()["target_per_metre"] == 0.33
+    for bad, message in (("dt:runs/full#target=300#target_per_metre=0.3", "not both"),
+                         ("dt:runs/full#target=abc", "target=<a number>"),
                          ("dt:runs/full#speed=3", "target=<a number>"),
                          ("dt:runs/full#target=3#target=4", "each once"),
                          ("dt:runs/full#drift_threshold=nan", "drift_threshold=<a number>"),
@@ -309,7 +315,8 @@ def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
     out = tmp_path / "eval"
     # Two episodes each (run 0 and the unperturbed lap): rendered DT episodes are slow here.
     run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach,"
-                      f"low=dt:{dt_workdir}@latest#target=20#drift_threshold=-1e9", "--runs", 1,
+                      f"low=dt:{dt_workdir}@latest#target_per_metre=0.0227#drift_threshold=-1e9",
+                      "--runs", 1,
                       "--max_steps", 60, "--video", "--video_format", "gif", "--out", out)
     assert run.returncode == 0, run.stderr[-3000:]
     markdown = (out / "results.md").read_text()
@@ -317,6 +324,7 @@ def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
         assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach", "low"]
     assert "Target returns other than the protocol's: low 20." in markdown
     low = json.loads((out / "runs" / "low" / "run_0000.json").read_text())
+    # 0.0227 per metre of lighthouse's 880 m lap: a target of 20.0
     assert (low["target_return"], low["drift_threshold"]) == (20.0, -1e9)
     # a threshold no logit stays under: every step drifts but the perturbation's
     assert low["drift_steps"] == low["steps"] - low["perturb_steps"] > 0
@@ -453,3 +461,15 @@ def test_two_shards_in_parallel_fill_one_evaluation(tmp_path):
     bad = evaluate_py(*common, "--out", tmp_path / "bad", "--shard=3/2")
     assert bad.returncode != 0 and "--shard must be i/n" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+@pytest.mark.game
+def test_the_default_time_limit_comes_from_the_track():
+    # The reference's 850 steps on lighthouse's 880 m; a 2.6 km track gets three times more,
+    # and two laps twice one.
+    from jaxkart.collect import track_length
+    from jaxkart.evaluation.protocol import time_limit
+
+    lighthouse = track_length("lighthouse")
+    assert time_limit(lighthouse) == 850 and time_limit(lighthouse, laps=2) == 1700
+    assert time_limit(track_length("black_forest")) > 2500

@@ -331,3 +331,57 @@ def test_upweight_repeats_the_best_episodes_windows_and_keeps_the_rest(store):
         bad.data[key] = value
         with pytest.raises(input_pipeline.DataError, match=match):
             input_pipeline.create_splits(bad)
+
+
+def _write_progress_episodes(store_dir, speeds_and_steps):
+    """Episodes whose kart moves `speed` metres every step for `steps` steps (rewards speed - 1)."""
+    for i, (speed, steps) in enumerate(speeds_and_steps):
+        rewards = np.full(steps, speed - 1.0, np.float32)
+        arrays = dict(images=np.zeros((steps, *SMALL_IMAGES), np.uint8),
+                      velocity=np.zeros((steps, 3), np.float32),
+                      rotation=np.zeros((steps, 4), np.float32),
+                      actions=np.zeros((steps, 4), np.float32), rewards=rewards)
+        meta = dict(controller="synthetic", drift=True, noise_level=0.0, seed=i, track="t",
+                    laps=1, finished=True, rescues=0, **{"return": float(rewards.sum())})
+        episode_store.write_episode(store_dir, episode_store.episode_name(i), arrays, meta)
+    return input_pipeline.list_episodes(store_dir)
+
+
+def test_advantage_weights_favour_the_steps_followed_by_faster_driving(tmp_path):
+    # 40 m laps at 2, 1 and 1 m/step, and one that stops after 10 m (never finishes).
+    episodes = _write_progress_episodes(tmp_path / "s", [(2.0, 20), (1.0, 40), (1.0, 40),
+                                                          (0.5, 20)])
+    weights = input_pipeline.advantage_weights(episodes, horizon=10.0, beta=2.0,
+                                               max_weight=100.0, bin_size=5.0)
+    fast, slow, _, stopped = (weights[e.key] for e in episodes)
+    assert [len(w) for w in (fast, slow, stopped)] == [20, 40, 20]
+    assert np.isclose(np.mean(np.concatenate(list(weights.values()))), 1.0)
+    # At the start the fast lap covers 10 m in 5 steps, the median lap (1 m/step) in 10:
+    # A = 5 steps, so its weight is e^2.5 times the median lap's (A = 0).
+    assert fast[0] / slow[0] == pytest.approx(np.exp(2.5), rel=1e-5)
+    assert np.all(fast[:10] > slow[0]) and np.allclose(slow[:30], slow[0])
+    # The stopped episode covers its first 10 m in its 20 steps, and never the next 10 m from
+    # anywhere after its first step: those steps weigh nothing.
+    assert stopped[0] > 0 and np.all(stopped[1:] == 0)
+    capped = input_pipeline.advantage_weights(episodes, horizon=10.0, beta=2.0, max_weight=2.0)
+    ratio = capped[episodes[0].key][0] / capped[episodes[1].key][0]
+    assert ratio == pytest.approx(2.0, rel=1e-5)  # e^2.5 before the cap
+    with pytest.raises(input_pipeline.DataError, match="advantage_beta"):
+        input_pipeline.advantage_weights(episodes, horizon=10.0, beta=0.0, max_weight=2.0)
+
+
+def test_advantage_weighted_training_batches_carry_the_weights_and_validation_none(store):
+    config = default.get_config()
+    config.data.store = str(store)
+    config.model.image_shape = SMALL_IMAGES
+    config.model.context_length = 4
+    config.data.advantage_horizon = 5.0
+    splits = input_pipeline.create_splits(config)
+    weights = input_pipeline.advantage_weights(splits.train_episodes, 5.0, 2.0, 20.0)
+    for i in (0, len(splits.train) - 1):
+        index, start, stop = splits.train.windows[i]
+        example = splits.train[i]
+        key = splits.train_episodes[index].key
+        assert np.array_equal(example["loss_weights"][example["mask"]], weights[key][start:stop])
+        assert np.all(example["loss_weights"][~example["mask"]] == 0)
+    assert "loss_weights" not in splits.val[0]

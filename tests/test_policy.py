@@ -260,7 +260,7 @@ def test_policy_from_checkpoint(kv_setup, monkeypatch, tmp_path):
 
 
 def test_policy_xla_flags_are_appended_once():
-    from jaxkart.policy import POLICY_XLA_FLAGS, with_policy_xla_flags
+    from jaxkart.determinism import POLICY_XLA_FLAGS, with_policy_xla_flags
 
     assert with_policy_xla_flags(None) == POLICY_XLA_FLAGS
     flags = with_policy_xla_flags("--xla_dump_to=/tmp/x")

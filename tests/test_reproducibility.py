@@ -7,7 +7,9 @@ import json
 
 import pytest
 
+from jaxkart import determinism
 from jaxkart import evaluate as ev
+from jaxkart.evaluation import compare
 
 TIMING = ("wall_s", "steps_per_s", "actor_s", "env_s")
 
@@ -23,6 +25,9 @@ def test_a_dt_evaluation_rerun_reproduces_every_run(dt_workdir, tmp_path):
         records.append({p.relative_to(out).as_posix(): json.loads(p.read_text())
                         for p in sorted((out / "runs").rglob("*.json"))})
     first, second = records
+    # Both recorded this machine, and the report says the runs come from it alone.
+    assert {r["machine"] for r in first.values()} == {determinism.machine()["id"]}
+    assert "Every run was played on machine" in (tmp_path / "second" / "results.md").read_text()
     assert len(first) == 2 and first.keys() == second.keys()
     for key in first:
         a = {k: v for k, v in first[key].items() if k not in TIMING}
@@ -32,3 +37,11 @@ def test_a_dt_evaluation_rerun_reproduces_every_run(dt_workdir, tmp_path):
     # sees), so the comparison above can fail.
     assert first["runs/tiny/run_0000.json"]["return"] != first["runs/tiny/unperturbed.json"][
         "return"]
+    # The comparison tool agrees, and sees a changed lap.
+    same = compare.compare(tmp_path / "first", tmp_path / "second")
+    assert same["tiny"]["same"] == 2 and not same["tiny"]["different"]
+    changed = tmp_path / "second" / "runs" / "tiny" / "run_0000.json"
+    changed.write_text(json.dumps(dict(json.loads(changed.read_text()), steps=1)))
+    assert compare.main([str(tmp_path / "first"), str(tmp_path / "second")]) == 1
+    assert compare.compare(tmp_path / "first", tmp_path / "second")["tiny"]["different"] == [
+        "tiny/run_0000.json (steps)"]

@@ -288,3 +288,26 @@ def test_a_real_checkpoint_with_fields_missing_from_its_config_loads_and_compute
     before = models.DecisionTransformer(old_config.model).apply(variables, batch, train=False)
     for key in now:  # xla convolutions and einsum attention: equal up to float rounding
         np.testing.assert_allclose(before[key], now[key], rtol=1e-4, atol=1e-5, err_msg=key)
+
+
+def test_dt_loss_weights_make_a_weighted_mean_over_the_steps():
+    rng = np.random.default_rng(0)
+    outputs = {name: jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)
+               for name in ("steer", "acceleration", "drift_logit", "brake_logit")}
+    batch = {"actions": jnp.asarray(rng.uniform(0, 1, (2, 3, 4)).round(), jnp.float32),
+             "mask": jnp.asarray([[True, True, False], [True, True, True]])}
+    predict = ("steer", "drift")
+    plain, count = tasks.dt_loss_sums(outputs, batch, predict)
+    ones, ones_count = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": jnp.ones((2, 3))},
+                                          predict)
+    assert float(count) == float(ones_count) == 5.0
+    assert all(np.isclose(float(plain[k]), float(ones[k])) for k in predict)
+    # Only step (1, 2) counts: the weighted mean is that step's loss, whatever its weight.
+    only = jnp.zeros((2, 3)).at[1, 2].set(3.0)
+    sums, weight = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": only}, predict)
+    steer = (float(outputs["steer"][1, 2]) - float(batch["actions"][1, 2, 0])) ** 2
+    assert float(weight) == 3.0 and np.isclose(float(sums["steer"]) / 3.0, steer, rtol=1e-5)
+    # A weight under the mask adds nothing.
+    masked = jnp.zeros((2, 3)).at[0, 2].set(5.0).at[0, 0].set(1.0)
+    sums, weight = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": masked}, predict)
+    assert float(weight) == 1.0

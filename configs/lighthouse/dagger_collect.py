@@ -13,8 +13,12 @@ return asked for, and by the start perturbation); the coach still labels every s
 N-1 of that lane (round 0: the offline DriftModel; then drift_x{N-1}_steer) drives alone at targets up to above the best
 return in the data, with correlated steering noise (actors.ExplorationActor, max sigma
 EXPLORE_NOISE) and a start perturbation; twice as many episodes as "dtN".
-Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 + 1000 N + i; evaluations:
-1234 + r).
+"dtsN": round N of the soft-steering lane: the model of round N-1 of that lane (round 0: the
+exploring lane's last, drift_x3_steer) drives alone at the same targets, its steer scaled by a
+factor drawn per episode from U(STEER_SCALE_MIN, 1) (actors.ExplorationActor): whole laps of
+softer steering, each with its true return.
+Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 + 1000 N + i;
+evaluations: 1234 + r).
 """
 
 from configs import collect_small
@@ -25,6 +29,7 @@ DT_TARGETS = (270.0, 285.0, 300.0, 315.0)
 EXPLORE_EPISODES = 60
 EXPLORE_TARGETS = (285.0, 300.0, 315.0)
 EXPLORE_NOISE = 0.4
+STEER_SCALE_MIN = 0.4
 
 
 def get_config(arg="planner1"):
@@ -38,13 +43,22 @@ def get_config(arg="planner1"):
                                 learner=f"planner:{planner.workdir(n - 1)}", beta=0.5 ** n,
                                 drift=True, perturb_max_steps=15, round=n, episodes=EPISODES)]
         return config
-    if arg.startswith("dt") and not arg.startswith("dtx"):
+    if arg.startswith("dt") and arg[2:3].isdigit():
         n = int(arg[len("dt"):])
         config.store = f"{paths.DAGGER_DATA}/dt_r{n}"
         config.base_seed = 40_000 + 1000 * n
         config.schedule = [dict(controller="learner", learner=f"dt:{dt.workdir(n - 1)}",
                                 beta=0.0, drift=True, target_returns=list(DT_TARGETS),
                                 perturb_max_steps=15, round=n, episodes=EPISODES)]
+        return config
+    if arg.startswith("dts"):
+        n = int(arg[len("dts"):])
+        config.store = f"{paths.DAGGER_DATA}/dts_r{n}"
+        config.base_seed = 60_000 + 1000 * n
+        config.schedule = [dict(controller="learner", learner=f"dt:{dt.soft_workdir(n - 1)}",
+                                beta=0.0, drift=True, target_returns=list(EXPLORE_TARGETS),
+                                perturb_max_steps=15, steer_scale_min=STEER_SCALE_MIN,
+                                round=n, episodes=EXPLORE_EPISODES)]
         return config
     if arg.startswith("dtx"):
         n = int(arg[len("dtx"):])
@@ -55,4 +69,4 @@ def get_config(arg="planner1"):
                                 perturb_max_steps=15, steer_noise=EXPLORE_NOISE, round=n,
                                 episodes=EXPLORE_EPISODES)]
         return config
-    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN or dtxN")
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN or dtsN")

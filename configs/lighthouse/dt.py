@@ -18,6 +18,13 @@ coach's labels (DAgger's way); the context keeps the executed actions.
 (DAgger's recovery), the drift the executed one; the best tenth of the training episodes by
 return counts three times (the Online DT's buffer keeps the best trajectories).
 "drift_xN": the same with the executed (noisy) actions as targets (measured once, round 1).
+"drift_awN": 800 more steps from the exploring lane's round N on the same data, the executed
+actions as targets, each step's loss weighted by its advantage over the next 80 m (how much
+sooner than the data's median there it covered them; data.advantage_horizon).
+"drift_sN": the soft-steering lane's round N: 800 more steps from its round N-1 (round 0: the
+exploring lane's round 3) on the coach's data and the lane's episodes (dagger_collect.py:dtsN,
+the DT's own steer scaled per episode), the executed actions as targets, the best tenth by
+return counting three times.
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
 return (self-imitation of the fastest laps, returns-to-go kept).
 """
@@ -45,6 +52,16 @@ def explore_workdir(round_: int, labels: str = "expert_steer") -> str:
     return f"{paths.CLOSED}/drift_x{round_}" + ("" if labels == "executed" else "_steer")
 
 
+SOFT_FROM = 3  # the soft-steering lane starts from the exploring lane's model of this round
+
+
+def soft_workdir(round_: int) -> str:
+    """The soft-steering lane's model of a round (0: the exploring lane's last)."""
+    if round_ == 0:
+        return explore_workdir(SOFT_FROM)
+    return f"{paths.CLOSED}/drift_s{round_}"
+
+
 def get_config(arg="drift_k60"):
     if arg == "nodrift":
         return paths.set_fields(nodrift.get_config(), data__store=paths.NODRIFT,
@@ -63,6 +80,20 @@ def get_config(arg="drift_k60"):
                                 init_from=explore_workdir(n - 1, labels),
                                 data__action_labels=labels, data__upweight_fraction=0.1,
                                 data__upweight=3)
+    if arg.startswith("drift_s"):  # drift_s<N>: the soft-steering lane's round N
+        n = int(arg[len("drift_s"):])
+        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dts_r{r}"
+                                                 for r in range(1, n + 1)]
+        return paths.set_fields(config, data__store=",".join(stores),
+                                init_from=soft_workdir(n - 1), data__action_labels="executed",
+                                data__upweight_fraction=0.1, data__upweight=3)
+    if arg.startswith("drift_aw"):  # drift_aw<N>: from the exploring lane's round N
+        n = int(arg[len("drift_aw"):])
+        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dtx_r{r}"
+                                                 for r in range(1, n + 1)]
+        return paths.set_fields(config, data__store=",".join(stores),
+                                init_from=explore_workdir(n), data__action_labels="executed",
+                                data__advantage_horizon=80.0, data__advantage_beta=2.0)
     if arg == "drift_top25":
         return paths.set_fields(config, init_from=explore_workdir(0), data__top_fraction=0.25)
     if arg.startswith("drift_r"):
@@ -75,4 +106,4 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=",".join(stores),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
-                     "drift_xN[_steer], drift_top25")
+                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25")

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 
 import jaxkart
-from jaxkart import fileio, malloc
+from jaxkart import determinism, fileio, malloc
 from jaxkart.bench import settings
 from jaxkart.bench.report import PARTS, check_complete, derive, format_table
 
@@ -64,11 +64,9 @@ def run_part_here(name: str, s: settings.Settings) -> dict:
 
 def run_part(name: str, s: settings.Settings) -> dict:
     """Runs one part in a fresh Python process; returns its result (or raises)."""
-    from jaxkart.policy import with_policy_xla_flags  # imports jax: not for a bad flag
-
     env = malloc.child_env(os.environ, s.malloc)
     if name == "policy":  # as evaluate.py's workers run the policy: single-threaded
-        env["XLA_FLAGS"] = with_policy_xla_flags(env.get("XLA_FLAGS"))
+        env["XLA_FLAGS"] = determinism.with_policy_xla_flags(env.get("XLA_FLAGS"))
     # The part imports the jaxkart this process imported (a checkout or an installed package).
     package_parent = Path(jaxkart.__file__).resolve().parents[1]
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(package_parent),

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import shutil
 import subprocess
 import warnings
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxkart import fileio, workers
+from jaxkart import determinism, fileio, workers
 from jaxkart.evaluation.protocol import (
     IMAGE_SHAPE,
     UNPERTURBED,
@@ -154,7 +153,8 @@ def run_job(job: EpisodeJob) -> dict:
     record = {"controller": spec.name, "kind": spec.kind,
               "run": UNPERTURBED if job.run is None else job.run,
               "perturbed": bool(job.perturb and spec.perturbable), **record,
-              "checkpoint_step": spec.checkpoint_step, "rendered": job.render}
+              "checkpoint_step": spec.checkpoint_step, "rendered": job.render,
+              "machine": determinism.machine()["id"]}
     if spec.kind == "dt":
         record["target_return"] = target_return
         record["drift_threshold"] = spec.drift_threshold or 0.0
@@ -254,6 +254,7 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
                 f"{out} holds an evaluation with a different protocol ({changes}); rerun with "
                 f"that protocol to continue it, or use another --out")
         record["controllers"] = dict(old.get("controllers", {}))
+        record["machines"] = dict(old.get("machines", {}))
     elif out.exists() and (not out.is_dir() or any(
             not (p.name.startswith(".") and ".tmp" in p.name) for p in out.iterdir())):
         # (a shard starting beside another sees the other's evaluation.json being written)
@@ -266,6 +267,8 @@ def check_out_dir(out: Path, protocol: Protocol, specs: list[ControllerSpec]) ->
                 f"controller {spec.name!r} was evaluated in {out} as {old_spec}, now it is "
                 f"{spec.describe()}; use another --out, or another name (NAME=<kind>:<workdir>)")
         record["controllers"][spec.name] = spec.describe()
+    here = determinism.machine()  # what the runs played here depend on (see jaxkart.determinism)
+    record.setdefault("machines", {})[here["id"]] = here
     return record
 
 
@@ -300,11 +303,6 @@ def run_jobs(jobs: list[EpisodeJob], protocol: Protocol, num_workers: int,
     # Spawned workers exec a fresh interpreter: JAX's fork warning (a DT was checked here) does
     # not apply.
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-    # Workers run the policy single-threaded next to their game (spawned children read XLA_FLAGS
-    # when they start JAX).
-    from jaxkart.policy import with_policy_xla_flags
-
-    os.environ["XLA_FLAGS"] = with_policy_xla_flags(os.environ.get("XLA_FLAGS"))
     groups: dict[tuple, list[EpisodeJob]] = {}
     for job in jobs:
         # Every race depends on its seed alone (the game's rand() is seeded per race), so

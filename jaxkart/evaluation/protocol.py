@@ -25,6 +25,7 @@ planners are rendered; the others run without graphics.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,11 +41,14 @@ BUILTIN_CONTROLLERS = {
     "ai": "the game's AI",
 }
 CONTROLLER_HELP = ("use coach, coach_drift, ai, "
-                   "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L] or "
+                   "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
+                   "[#drift_threshold=L] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
-DT_OPTIONS = ("target", "drift_threshold")  # "#key=value" after a dt: controller's workdir
+# "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
+# many times the track's lap length (times the laps), for a model that drives many tracks.
+DT_OPTIONS = ("target", "target_per_metre", "drift_threshold")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -65,6 +69,7 @@ class ControllerSpec:
     drift: bool = True  # planner: the coach's heuristic may drift (planner_nodrift: never)
     target_return: float | None = None  # dt: its own first return-to-go (None: the protocol's)
     drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
+    target_per_metre: float | None = None  # dt: target_return = this * the track's laps' length
 
     @property
     def render(self) -> bool:
@@ -97,6 +102,8 @@ class ControllerSpec:
             out["target_return"] = self.target_return
         if self.drift_threshold is not None:
             out["drift_threshold"] = self.drift_threshold
+        if self.target_per_metre is not None:
+            out["target_per_metre"] = self.target_per_metre
         return out
 
     def effective_target_return(self, protocol: Protocol) -> float:
@@ -127,8 +134,9 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
         except ValueError:
             number = None
         if number is None or not np.isfinite(number):
-            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number> or "
-                                  f"drift_threshold=<a number>, each once, e.g. "
+            raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
+                                  f"target_per_metre=<a number> or drift_threshold=<a number>, "
+                                  f"each once, e.g. "
                                   f"dt:runs/full#target=300#drift_threshold=-1")
         values[key] = number
     if prefix != "dt":
@@ -159,6 +167,9 @@ def parse_controller(text: str) -> ControllerSpec:
         options = _dt_options(text, option_text, prefix)
     target_return = options.get("target")
     drift_threshold = options.get("drift_threshold")
+    target_per_metre = options.get("target_per_metre")
+    if target_return is not None and target_per_metre is not None:
+        raise EvaluationError(f"controller {text!r}: give #target or #target_per_metre, not both")
     which = "best"
     match = re.fullmatch(r"(.*)@(best|latest)", workdir)
     if match:
@@ -172,12 +183,14 @@ def parse_controller(text: str) -> ControllerSpec:
                 + ("@latest" if which == "latest" else ""))
     if target_return is not None and not named:
         name += f"#target={target_return:g}"
+    if target_per_metre is not None and not named:
+        name += f"#target_per_metre={target_per_metre:g}"
     if drift_threshold is not None and not named:
         name += f"#drift_threshold={drift_threshold:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
-                          drift_threshold=drift_threshold)
+                          drift_threshold=drift_threshold, target_per_metre=target_per_metre)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
@@ -213,6 +226,18 @@ class Protocol:
 
     def to_dict(self) -> dict:
         return {"format_version": FORMAT_VERSION, **asdict(self)}
+
+
+# The default time limit per metre of lap: the reference's 850 steps on lighthouse's 880 m
+# (0.966; the coach needs 0.6-0.8 steps per metre on every race track, the AI 0.7-0.85).
+TIME_LIMIT_PER_METRE = 850 / 880
+
+
+def time_limit(length: float, laps: int = 1) -> int:
+    """The default --max_steps of a track whose lap is `length` metres: TIME_LIMIT_PER_METRE
+    steps per metre of its laps, rounded up (lighthouse: 850, the reference's), so a longer
+    track gets a longer limit."""
+    return int(math.ceil(TIME_LIMIT_PER_METRE * float(length) * int(laps) - 1e-6))
 
 
 def perturbation(seed: int, max_steps: int = 15) -> np.ndarray:

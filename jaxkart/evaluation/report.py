@@ -27,7 +27,7 @@ PAIRED_REFERENCES = ("coach", "coach_drift")
 CSV_FIELDS = ("controller", "kind", "run", "seed", "perturbed", "perturb_steps",
               "perturb_start", "steps", "return", "finished", "truncated", "rescues",
               "distance", "finish_time", "drift_steps", "checkpoint_step", "wall_s", "steps_per_s",
-              "actor_s", "env_s")
+              "actor_s", "env_s", "machine")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -150,12 +150,28 @@ def protocol_lines(protocol: Protocol, runs: int) -> list[str]:
     return lines
 
 
+def machine_line(machines: list[str]) -> str:
+    """Which machines (`jaxkart.determinism.machine` ids) the runs were played on, in words."""
+    if machines == ["unrecorded"]:
+        return "The runs do not record their machine (played before it was recorded)."
+    if len(machines) == 1:
+        return (f"Every run was played on machine {machines[0]} (evaluation.json's machines): "
+                f"there, a rerun plays every lap again to the step.")
+    return (f"The runs come from {len(machines)} machines ({', '.join(machines)}; "
+            f"evaluation.json's machines): laps played on different ones may differ "
+            f"(jaxkart/determinism.py).")
+
+
 def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protocol,
-                    runs: int, pairs: list[dict] | None = None) -> str:
+                    runs: int, pairs: list[dict] | None = None,
+                    machines: list[str] | None = None) -> str:
     """The results as Markdown: steps (Table 7), returns, each controller against the coaches
     run by run (`paired`), and the unperturbed lap."""
     out = [f"# Evaluation on {protocol.track}", ""]
-    out += [f"{line}  " for line in protocol_lines(protocol, runs)] + [""]
+    out += [f"{line}  " for line in protocol_lines(protocol, runs)]
+    if machines:
+        out.append(f"{machine_line(machines)}  ")
+    out.append("")
     out += ["## Steps (Table 7)", "",
             "| Controller | Runs | Mean | Median | Std | Max | Min | Range | Finish rate "
             "| Mean rescues | Drift share |",
@@ -201,8 +217,8 @@ def markdown_tables(rows: list[dict], unperturbed: list[dict], protocol: Protoco
 
 
 def write_markdown(path, rows, unperturbed, protocol: Protocol, runs: int,
-                   pairs: list[dict] | None = None) -> str:
-    text = markdown_tables(rows, unperturbed, protocol, runs, pairs)
+                   pairs: list[dict] | None = None, machines: list[str] | None = None) -> str:
+    text = markdown_tables(rows, unperturbed, protocol, runs, pairs, machines)
     fileio.write_text(path, text)
     return text
 
@@ -271,7 +287,9 @@ def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
     pairs = paired(run_records)
     write_runs_csv(out / "runs.csv", list(run_records) + [
         r for r in unperturbed if r.get("run") == UNPERTURBED])
-    markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs, pairs)
+    machines = sorted({r.get("machine", "unrecorded") for r in list(run_records) + unperturbed})
+    markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs, pairs,
+                              machines)
     plot_bars(rows, "steps", out / "median_steps.png", "steps (lower is faster)",
               f"median steps, {runs} runs on {protocol.track} (whiskers: min, max)")
     plot_bars(rows, "return", out / "median_return.png", "return",
@@ -282,7 +300,7 @@ def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
                                                   "finished", "rescues")}
                                for r in unperturbed],
                "unperturbed_source": "extra run" if protocol.perturb else "run 0",
-               "std": "population (ddof=0)", "videos": videos or {},
+               "std": "population (ddof=0)", "videos": videos or {}, "machines": machines,
                "notes": protocol_lines(protocol, runs), "markdown": markdown}
     fileio.write_json(out / "summary.json", summary)
     return summary

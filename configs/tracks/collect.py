@@ -1,0 +1,31 @@
+"""Stage: one training track's coach episodes for the multi-track models.
+
+    python collect.py --config configs/tracks/collect.py:zengarden
+
+30 rendered laps per track: drift on and off, each 4 without noise, 6 with medium and 5 with high
+noise (the paper's lighthouse mix of 150, scaled down to leave room for 10 tracks). Race seeds
+70_000 + 1000 * (the track's index in split.TRAIN) + i, which no evaluation uses.
+"""
+
+from configs import collect_small
+from configs.tracks import split
+
+MIX = ((0.0, 4), (0.5, 6), (1.0, 5))
+
+
+def store(track: str) -> str:
+    return f"data/tracks/{track}"
+
+
+def get_config(track="lighthouse"):
+    if track not in split.TRAIN:
+        raise ValueError(f"{track!r} is not a training track (configs/tracks/split.py: "
+                         f"{', '.join(split.TRAIN)}): held-out tracks are never collected")
+    config = collect_small.get_config()
+    config.track = track
+    config.store = store(track)
+    config.base_seed = 70_000 + 1000 * split.TRAIN.index(track)
+    config.max_steps = 1500  # the coach laps every training track in at most 906 steps
+    config.schedule = [dict(controller="coach", drift=drift, noise_level=level, episodes=count)
+                       for drift in (True, False) for level, count in MIX]
+    return config

@@ -1,0 +1,70 @@
+"""The multi-track report over per-track evaluations, and the track split of its config."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from jaxkart import experiment, track_report
+
+
+def _summary(track, medians, finish=None, limit=850):
+    finish = finish or {}
+    return {"protocol": {"track": track, "max_steps": limit},
+            "table": [{"controller": name, "runs": 20, "steps": {"median": m},
+                       "finish_rate": finish.get(name, 1.0)} for name, m in medians.items()]}
+
+
+def test_the_report_tables_every_track_against_the_ai(tmp_path):
+    evals = tmp_path / "eval"
+    for track, medians, finish in (
+            ("lighthouse", {"coach": 608, "ai": 660}, None),
+            ("abyss", {"coach": 906, "ai": 1000, "dt": 950}, {"dt": 0.9}),
+            ("zengarden", {"coach": 489, "ai": 588}, None)):
+        (evals / track).mkdir(parents=True)
+        (evals / track / "summary.json").write_text(json.dumps(_summary(track, medians, finish)))
+    assert track_report.main(["--evals", str(evals), "--out", str(tmp_path / "out"),
+                              "--train", "lighthouse,zengarden"]) == 0
+    text = (tmp_path / "out" / "results.md").read_text()
+    lines = [x for x in text.splitlines() if x.startswith("| ") and "split" not in x]
+    # Training tracks first, then the held-out ones; a controller missing on a track is "-".
+    assert [x.split(" | ")[0][2:] for x in lines] == ["lighthouse", "zengarden", "abyss"]
+    assert lines[0].endswith("| 608 / 1.00 (0.921) | 660 / 1.00 | - |")
+    assert "950 / 0.90 (0.950)" in lines[2]
+    assert "- dt: every run finished on 0 of 1 tracks (not on abyss)" in text
+    assert (tmp_path / "out" / "median_steps.png").stat().st_size > 5000
+    rows = json.loads((tmp_path / "out" / "results.json").read_text())["rows"]
+    assert {(r["track"], r["split"]) for r in rows} >= {("abyss", "held out"),
+                                                         ("zengarden", "train")}
+    with pytest.raises(SystemExit, match="no <track>/summary.json"):
+        track_report.main(["--evals", str(tmp_path / "out"), "--out", str(tmp_path / "x")])
+
+
+def test_the_track_experiment_keeps_held_out_tracks_out_of_training():
+    from configs.tracks import split
+
+    assert len(split.TRAIN) <= 10 and len(split.HELD_OUT) >= 8
+    assert set(split.TRAIN) <= set(split.RACE_TRACKS) and not set(split.TRAIN) & set(
+        split.HELD_OUT)
+    stages = experiment.load_stages("configs/tracks/baselines.py")
+    evaluated = [s["args"][s["args"].index("--track") + 1] for s in stages
+                 if s["run"] == "evaluate"]
+    assert sorted(evaluated) == sorted(split.RACE_TRACKS)
+    report = experiment.command(stages[-1], python="python")
+    assert report[:3] == ["python", "-m", "jaxkart.track_report"]
+
+
+def test_only_training_tracks_are_collected_and_every_model_trains_on_them_alone():
+    from configs.tracks import collect, split
+
+    assert collect.get_config("zengarden").track == "zengarden"
+    seeds = {collect.get_config(t).base_seed for t in split.TRAIN}
+    assert len(seeds) == len(split.TRAIN) and min(seeds) >= 70_000  # no evaluation's seeds
+    with pytest.raises(ValueError, match="not a training track"):
+        collect.get_config(split.HELD_OUT[0])
+    stages = experiment.load_stages("configs/tracks/multitrack.py")
+    stores = {arg.split("=", 1)[1] for s in stages if s["run"] == "train"
+              for arg in s["args"] if arg.startswith("--config.data.store=")}
+    assert stores == {",".join(collect.store(t) for t in split.TRAIN)}
+    assert {s["config"].split(":")[1] for s in stages if s["run"] == "collect"} == set(split.TRAIN)
