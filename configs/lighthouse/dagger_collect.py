@@ -43,30 +43,21 @@ def get_config(arg="planner1"):
                                 learner=f"planner:{planner.workdir(n - 1)}", beta=0.5 ** n,
                                 drift=True, perturb_max_steps=15, round=n, episodes=EPISODES)]
         return config
-    if arg.startswith("dt") and arg[2:3].isdigit():
-        n = int(arg[len("dt"):])
-        config.store = f"{paths.DAGGER_DATA}/dt_r{n}"
-        config.base_seed = 40_000 + 1000 * n
-        config.schedule = [dict(controller="learner", learner=f"dt:{dt.workdir(n - 1)}",
-                                beta=0.0, drift=True, target_returns=list(DT_TARGETS),
-                                perturb_max_steps=15, round=n, episodes=EPISODES)]
-        return config
-    if arg.startswith("dts"):
-        n = int(arg[len("dts"):])
-        config.store = f"{paths.DAGGER_DATA}/dts_r{n}"
-        config.base_seed = 60_000 + 1000 * n
-        config.schedule = [dict(controller="learner", learner=f"dt:{dt.soft_workdir(n - 1)}",
-                                beta=0.0, drift=True, target_returns=list(EXPLORE_TARGETS),
-                                perturb_max_steps=15, steer_scale_min=STEER_SCALE_MIN,
-                                round=n, episodes=EXPLORE_EPISODES)]
-        return config
-    if arg.startswith("dtx"):
-        n = int(arg[len("dtx"):])
-        config.store = f"{paths.DAGGER_DATA}/dtx_r{n}"
-        config.base_seed = 50_000 + 1000 * n
-        config.schedule = [dict(controller="learner", learner=f"dt:{dt.explore_workdir(n - 1)}",
-                                beta=0.0, drift=True, target_returns=list(EXPLORE_TARGETS),
-                                perturb_max_steps=15, steer_noise=EXPLORE_NOISE, round=n,
-                                episodes=EXPLORE_EPISODES)]
+    lanes = {  # prefix: (store, seed base, the learner of round n - 1, targets, episodes, extra)
+        "dt": ("dt_r", 40_000, dt.workdir, DT_TARGETS, EPISODES, {}),
+        "dtx": ("dtx_r", 50_000, dt.explore_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
+                dict(steer_noise=EXPLORE_NOISE)),
+        "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
+                dict(steer_scale_min=STEER_SCALE_MIN)),
+    }
+    prefix = arg.rstrip("0123456789")
+    if prefix in lanes and arg[len(prefix):]:
+        n = int(arg[len(prefix):])
+        store, seeds, learner, targets, episodes, extra = lanes[prefix]
+        config.store = f"{paths.DAGGER_DATA}/{store}{n}"
+        config.base_seed = seeds + 1000 * n
+        config.schedule = [dict(controller="learner", learner=f"dt:{learner(n - 1)}", beta=0.0,
+                                drift=True, target_returns=list(targets), perturb_max_steps=15,
+                                round=n, episodes=episodes, **extra)]
         return config
     raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN or dtsN")
