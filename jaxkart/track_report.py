@@ -113,8 +113,7 @@ def plot(table: list[dict], controllers: list[str], path: Path) -> None:
     finite = [r["vs_ai"] for r in table if r["vs_ai"] is not None]
     if finite:
         ax.set_ylim(max(0.0, min(finite) - 0.05), max(finite) + 0.05)
-    ax.legend(fontsize=8, ncol=len(shown) + 1, loc="upper center",
-              bbox_to_anchor=(0.5, -0.45), frameon=False)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0), frameon=False)
     fig.tight_layout()
     fileio.save_figure(fig, path, format="png")
     plt.close(fig)
