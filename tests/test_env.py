@@ -17,10 +17,22 @@ ROOT = PROBE.parent.parent
 
 
 def probe(name: str, env: dict | None = None, timeout: float = 600, **kwargs) -> dict:
-    """Runs tests/game_probe.py NAME in a fresh process and returns its JSON result."""
+    """Runs tests/game_probe.py NAME in a fresh process and returns its JSON result.
+
+    A probe whose game died of a signal is run once more: under heavy load (two test processes
+    beside each other) the game itself has crashed ("double free or corruption", SIGABRT) in 1
+    of 2 full suites, as evaluation and collection workers' games sometimes do (they retry too,
+    jaxkart.workers). Any other failure, or a second crash, fails the test.
+    """
     full_env = dict(os.environ, **(env or {}))
-    proc = subprocess.run([sys.executable, str(PROBE), name, json.dumps(kwargs)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout, env=full_env)
+    command = [sys.executable, str(PROBE), name, json.dumps(kwargs)]
+    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                          env=full_env)
+    if proc.returncode < 0:
+        print(f"probe {name}: the game died of signal {-proc.returncode} ({proc.stderr[-200:]!r});"
+              f" once more")
+        proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True,
+                              timeout=timeout, env=full_env)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, f"probe {name} failed:\n{proc.stdout}\n{proc.stderr}"
     return json.loads(lines[-1][len("RESULT "):])
