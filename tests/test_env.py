@@ -20,8 +20,8 @@ def probe(name: str, env: dict | None = None, timeout: float = 600, **kwargs) ->
     """Runs tests/game_probe.py NAME in a fresh process and returns its JSON result.
 
     A probe whose game died of a signal is run once more: under heavy load (two test processes
-    beside each other) the game itself has crashed ("double free or corruption", SIGABRT) in 1
-    of 2 full suites, as evaluation and collection workers' games sometimes do (they retry too,
+    beside each other) the game itself has crashed ("double free or corruption", SIGABRT) once
+    in three full suites, as evaluation and collection workers' games sometimes do (they retry too,
     jaxkart.workers). Any other failure, or a second crash, fails the test.
     """
     full_env = dict(os.environ, **(env or {}))
