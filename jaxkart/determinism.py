@@ -2,7 +2,7 @@
 
 The frames come from Mesa's llvmpipe, which compiles its shaders for the host CPU, and the
 policy's numbers from XLA, which does the same. Measured on this project's machines (an
-AVX-512 Xeon, `docs/evaluation.md`):
+AVX-512 Xeon; docs/environment.md, "Frames that depend only on the game"):
 
 * llvmpipe limited to SSE4.1 (`GALLIUM_OVERRIDE_CPU_CAPS=sse4.1`) changed every frame of a
   coach lap (up to 177 pixels, by up to 66); limited to AVX2 (`=avx`) it changed none.

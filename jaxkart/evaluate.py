@@ -90,11 +90,11 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
     if not math.isfinite(float(target_return)):
         raise EvaluationError(f"--target_return must be a finite number, not {target_return}")
     specs = parse_controllers(controllers)
+    check_track(track)
     length = None  # metres of one lap, read from the game where something needs it
     if max_steps is None or any(s.target_per_metre is not None for s in specs):
         from jaxkart.collect import track_length
 
-        check_track(track)
         length = track_length(track)
     if max_steps is None:
         max_steps = time_limit(length, laps)
@@ -106,7 +106,6 @@ def evaluate(controllers, out, *, runs: int = 20, track: str = "lighthouse",
                         perturb=bool(perturb), perturb_max_steps=int(perturb_max_steps),
                         base_seed=int(base_seed))
     out = Path(out)
-    check_track(track)
     specs = check_controllers(specs, protocol)
     record = check_out_dir(out, protocol, specs)
 

@@ -59,14 +59,12 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
         "brake": lambda: optax.sigmoid_binary_cross_entropy(outputs["brake_logit"],
                                                             actions[..., 3]),
     }
+    # Per-step weights (data.advantage_horizon), else 1: a weighted mean over the real steps.
+    weights = jnp.where(mask, batch.get("loss_weights", jnp.ones(mask.shape)).astype(jnp.float32),
+                        0.0)
     # where, not multiply: whatever the model computes under the mask (even inf) adds nothing.
-    if "loss_weights" in batch:  # data.advantage_horizon: a weighted mean over the steps
-        weights = jnp.where(mask, batch["loss_weights"].astype(jnp.float32), 0.0)
-        sums = {name: jnp.sum(jnp.where(mask, weights * per_step[name](), 0.0))
-                for name in predict}
-        return sums, jnp.sum(weights)
-    sums = {name: jnp.sum(jnp.where(mask, per_step[name](), 0.0)) for name in predict}
-    return sums, jnp.sum(mask.astype(jnp.float32))
+    sums = {name: jnp.sum(jnp.where(mask, weights * per_step[name](), 0.0)) for name in predict}
+    return sums, jnp.sum(weights)
 
 
 def autoencoder_loss_sums(reconstruction: jax.Array, batch: Mapping[str, jax.Array],

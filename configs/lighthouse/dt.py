@@ -62,6 +62,12 @@ def soft_workdir(round_: int) -> str:
     return f"{paths.CLOSED}/drift_s{round_}"
 
 
+def _stores(lane: str, n: int) -> str:
+    """The coach's data and a closed-loop lane's episodes of rounds 1..n (data/closed_loop)."""
+    return ",".join([paths.PAPER, paths.NODRIFT]
+                    + [f"{paths.DAGGER_DATA}/{lane}_r{r}" for r in range(1, n + 1)])
+
+
 def get_config(arg="drift_k60"):
     if arg == "nodrift":
         return paths.set_fields(nodrift.get_config(), data__store=paths.NODRIFT,
@@ -74,24 +80,18 @@ def get_config(arg="drift_k60"):
         name = arg[len("drift_x"):]
         labels = "expert_steer" if name.endswith("_steer") else "executed"
         n = int(name.removesuffix("_steer"))
-        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dtx_r{r}"
-                                                 for r in range(1, n + 1)]
-        return paths.set_fields(config, data__store=",".join(stores),
+        return paths.set_fields(config, data__store=_stores("dtx", n),
                                 init_from=explore_workdir(n - 1, labels),
                                 data__action_labels=labels, data__upweight_fraction=0.1,
                                 data__upweight=3)
     if arg.startswith("drift_s"):  # drift_s<N>: the soft-steering lane's round N
         n = int(arg[len("drift_s"):])
-        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dts_r{r}"
-                                                 for r in range(1, n + 1)]
-        return paths.set_fields(config, data__store=",".join(stores),
+        return paths.set_fields(config, data__store=_stores("dts", n),
                                 init_from=soft_workdir(n - 1), data__action_labels="executed",
                                 data__upweight_fraction=0.1, data__upweight=3)
     if arg.startswith("drift_aw"):  # drift_aw<N>: from the exploring lane's round N
         n = int(arg[len("drift_aw"):])
-        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dtx_r{r}"
-                                                 for r in range(1, n + 1)]
-        return paths.set_fields(config, data__store=",".join(stores),
+        return paths.set_fields(config, data__store=_stores("dtx", n),
                                 init_from=explore_workdir(n), data__action_labels="executed",
                                 data__advantage_horizon=80.0, data__advantage_beta=2.0)
     if arg == "drift_top25":
@@ -101,9 +101,7 @@ def get_config(arg="drift_k60"):
         expert = name.endswith("_expert")
         n = int(name.removesuffix("_expert"))
         labels = "expert" if expert else "executed"
-        stores = [paths.PAPER, paths.NODRIFT] + [f"{paths.DAGGER_DATA}/dt_r{r}"
-                                                 for r in range(1, n + 1)]
-        return paths.set_fields(config, data__store=",".join(stores),
+        return paths.set_fields(config, data__store=_stores("dt", n),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
                      "drift_xN[_steer], drift_sN, drift_awN, drift_top25")

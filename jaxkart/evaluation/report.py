@@ -155,8 +155,7 @@ def machine_line(machines: list[str]) -> str:
     if machines == ["unrecorded"]:
         return "The runs do not record their machine (played before it was recorded)."
     if len(machines) == 1:
-        return (f"Every run was played on machine {machines[0]} (evaluation.json's machines): "
-                f"there, a rerun plays every lap again to the step.")
+        return f"Every run was played on machine {machines[0]} (evaluation.json's machines)."
     return (f"The runs come from {len(machines)} machines ({', '.join(machines)}; "
             f"evaluation.json's machines): laps played on different ones may differ "
             f"(jaxkart/determinism.py).")
