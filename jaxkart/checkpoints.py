@@ -342,11 +342,19 @@ def _quiet_failed_read() -> None:
     gc.collect()
 
 
+# Orbax's read coroutines: one abandoned after a refused restore can raise its read's error when
+# it is finalised ("Exception ignored in: <coroutine object ...>"), seen once in a full suite.
+_ABANDONED_READS = ("_read_array_index_and_device_put",)
+
+
 def _unless_closed_loop(hook, value_of):
-    """`hook`, silent for the RuntimeError("Event loop is closed") of an abandoned read."""
+    """`hook`, silent for the RuntimeError("Event loop is closed") of an abandoned read, and for
+    the error an abandoned read coroutine raises when it is finalised."""
     def quiet(args):
         value = value_of(args)
         if isinstance(value, RuntimeError) and "Event loop is closed" in str(value):
+            return
+        if getattr(getattr(args, "object", None), "__name__", "") in _ABANDONED_READS:
             return
         hook(args)
     quiet._jaxkart = True

@@ -449,3 +449,25 @@ def test_shipped_model_loads_intact_without_writing_and_drives_the_model():
     assert out["steer"].shape == (1, 4)
     assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(out))
     assert tree_files(SHIPPED_MODEL) == before  # nothing written, not even a timestamp
+
+
+def test_abandoned_read_reports_are_kept_off_stderr_and_others_are_not():
+    import types
+
+    from jaxkart.checkpoints import _unless_closed_loop
+
+    async def _read_array_index_and_device_put():  # the name of Orbax's read coroutine
+        pass
+
+    async def something_else():
+        pass
+
+    seen = []
+    quiet = _unless_closed_loop(seen.append, lambda a: a.exc_value)
+    for make, error in ((_read_array_index_and_device_put, Exception("reading array index")),
+                        (something_else, RuntimeError("Event loop is closed")),
+                        (something_else, Exception("a real one"))):
+        coroutine = make()
+        quiet(types.SimpleNamespace(exc_value=error, object=coroutine))
+        coroutine.close()
+    assert [str(a.exc_value) for a in seen] == ["a real one"]
