@@ -17,7 +17,7 @@ APT_PACKAGES=(
 # 1.4+dfsg-2; another release (Debian 13) may carry another 1.4 build, or only a newer line.
 ASSETS=supertuxkart-data
 installed_assets="$(dpkg-query -W -f='${Status} ${Version}' "$ASSETS" 2>/dev/null \
-  | sed -n 's/^install ok installed //p')"
+  | sed -n 's/^install ok installed //p' || true)"
 if [[ "$installed_assets" != 1.4* ]]; then
   $SUDO apt-get update -qq
   version="$(apt-cache madison "$ASSETS" 2>/dev/null | awk -F'|' '{gsub(/ /, "", $2); print $2}' \
