@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from jaxkart import experiment, track_report
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _summary(track, medians, finish=None, limit=850):
@@ -68,3 +71,30 @@ def test_only_training_tracks_are_collected_and_every_model_trains_on_them_alone
               for arg in s["args"] if arg.startswith("--config.data.store=")}
     assert stores == {",".join(collect.store(t) for t in split.TRAIN)}
     assert {s["config"].split(":")[1] for s in stages if s["run"] == "collect"} == set(split.TRAIN)
+
+
+def test_the_models_join_every_tracks_evaluation_rgb_first():
+    from configs.tracks import baselines, evaluate_models, multitrack, split
+
+    stages = experiment.load_stages("configs/tracks/evaluate_models.py")
+    evals = [s for s in stages if s["run"] == "evaluate"]
+    controllers = {s["name"]: s["args"][s["args"].index("--controllers") + 1].split(",")
+                   for s in evals}
+    for track in split.RACE_TRACKS:
+        rgb, both = controllers[f"eval_rgb_{track}"], controllers[f"eval_{track}"]
+        assert rgb == baselines.CONTROLLERS.split(",") + evaluate_models.MODELS[:1]
+        assert both == baselines.CONTROLLERS.split(",") + evaluate_models.MODELS
+    names = [s["name"] for s in stages]
+    assert max(names.index(f"eval_rgb_{t}") for t in split.RACE_TRACKS) < min(
+        names.index(f"eval_{t}") for t in split.RACE_TRACKS) and names[-1] == "report"
+    # Every model asks each track for a return from its length alone.
+    assert all("#target_per_metre=" in m for m in evaluate_models.MODELS)
+    # The DTs' timestep table covers the longest time limit of any track (the committed table's).
+    limits = [r["time_limit"] for r in
+              json.loads((ROOT / "results/tracks/results.json").read_text())["rows"]]
+    dts = [s for s in experiment.load_stages("configs/tracks/multitrack.py")
+           if s["config"] == "configs/drift.py"]
+    assert len(dts) == 4 and max(limits) > 2000
+    for s in dts:
+        assert f"--config.model.max_timestep={multitrack.MAX_TIMESTEP}" in s["args"]
+    assert multitrack.MAX_TIMESTEP >= max(limits)

@@ -339,3 +339,56 @@ def test_train_py_autoencoder_then_dt_from_it(store, tmp_path):
     assert run.returncode != 0
     assert "train.py: error: workdir" in run.stderr and "optim.learning_rate" in run.stderr
     assert {p: p.stat().st_mtime_ns for p in dt.rglob("*")} == before
+
+
+def test_init_from_grows_the_timestep_table_as_the_old_model_clipped(store, tmp_path):
+    config = tiny_config(store)
+    config.model.max_timestep = 20
+    variables = training.init_variables(config, jax.random.PRNGKey(3))
+    saved = checkpoints.Checkpoints(tmp_path / "short")
+    saved.save_best(1, variables, config, 0.5)
+    saved.wait()
+    saved.close()
+    old = np.asarray(variables["params"]["timestep_embed"]["embedding"])
+
+    longer = tiny_config(store)
+    longer.model.max_timestep = 32  # e.g. a longer track's time limit than the checkpoint's
+    longer.init_from = str(tmp_path / "short")
+    grown, _ = training.initial_variables(longer, jax.random.PRNGKey(4))
+    rows = np.asarray(grown["params"]["timestep_embed"]["embedding"])
+    # Timesteps the old model saw keep their rows; later ones get its last row, which is what
+    # the old model clipped them to, so the grown model acts as the loaded one did.
+    assert rows.shape == (32, old.shape[1])
+    np.testing.assert_array_equal(rows[:20], old)
+    np.testing.assert_array_equal(rows[20:], np.repeat(old[-1:], 12, 0))
+    for a, b in zip(jax.tree.leaves(grown["params"]["action_head"]),
+                    jax.tree.leaves(variables["params"]["action_head"]), strict=True):
+        np.testing.assert_array_equal(a, b)  # the rest is the checkpoint's
+
+    shorter = tiny_config(store)
+    shorter.model.max_timestep = 10  # a smaller table is not cut: the structures differ
+    shorter.init_from = str(tmp_path / "short")
+    with pytest.raises(checkpoints.CheckpointError):
+        training.initial_variables(shorter, jax.random.PRNGKey(4))
+
+
+def test_init_from_an_rgb_model_starts_a_grayscale_one_that_sees_gray_frames_alike(store,
+                                                                                   tmp_path):
+    config = tiny_config(store)
+    variables = training.init_variables(config, jax.random.PRNGKey(5))
+    saved = checkpoints.Checkpoints(tmp_path / "rgb")
+    saved.save_best(1, variables, config, 0.5)
+    saved.wait()
+    saved.close()
+    gray = tiny_config(store)
+    gray.model.grayscale = True
+    gray.init_from = str(tmp_path / "rgb")
+    grown, _ = training.initial_variables(gray, jax.random.PRNGKey(6))
+    assert grown["params"]["encoder"]["stem_conv"]["kernel"].shape[-2] == 1
+    # On a frame whose channels are equal, the grayscale encoder's embedding is the RGB one's.
+    rng = np.random.default_rng(0)
+    level = rng.integers(0, 256, (2, *IMAGES[:2], 1), dtype=np.uint8)
+    frames = jnp.asarray(np.repeat(level, 3, -1))
+    rgb = models.encode_images(variables, frames, config=config.model)
+    as_gray = models.encode_images(grown, frames, config=gray.model)
+    np.testing.assert_allclose(np.asarray(as_gray), np.asarray(rgb), rtol=1e-4, atol=1e-4)

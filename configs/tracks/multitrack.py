@@ -14,6 +14,7 @@ STORES = ",".join(collect.store(t) for t in split.TRAIN)
 R = "runs/tracks"
 COMMON = ["--config.train.progress_bar=False", f"--config.data.store={STORES}"]
 GRAY = "--config.model.grayscale=True"
+MAX_TIMESTEP = 2600
 
 
 def train(name, config, *args):
@@ -40,10 +41,34 @@ def dt(suffix: str, *gray: str) -> dict:
                  "--config.optim.learning_rate=3e-4", "--config.optim.warmup_steps=100",
                  "--config.optim.schedule=cosine", "--config.train.steps=3000",
                  "--config.train.eval_every=250", "--config.train.checkpoint_every=250",
+                 # the longest held-out time limit (black_forest's 2,525 steps) must fit
+                 f"--config.model.max_timestep={MAX_TIMESTEP}",
                  f"--config.embedding_cache={R}/embeddings{suffix}")
+
+
+SHIPPED = "results/lighthouse/model"
+
+
+def dt_from_shipped(suffix: str = "", *gray: str) -> dict:
+    """The shipped lighthouse DT fine-tuned end to end on every training track (its encoder
+    trained too): the DT from the tracks' own frozen encoder (dt()) followed the coach's steer
+    poorly (see docs/environment.md, "Every race track"). Grayscale starts from the same RGB
+    model, its first kernel summed over the colours (jaxkart.training's init_from)."""
+    return train(f"drift_shipped{suffix}", "configs/drift.py", *gray,
+                 f"--config.init_from={SHIPPED}",
+                 "--config.model.frozen_encoder=False", "--config.model.context_length=60",
+                 "--config.data.window=sliding", "--config.data.batch_size=8",
+                 "--config.data.action_labels=expert_steer",
+                 "--config.optim.learning_rate=1e-4", "--config.optim.warmup_steps=50",
+                 "--config.optim.schedule=cosine", "--config.optim.end_learning_rate_fraction=0.1",
+                 "--config.train.steps=600", "--config.train.eval_every=200",
+                 "--config.train.checkpoint_every=100", "--config.train.max_eval_batches=40",
+                 f"--config.model.max_timestep={MAX_TIMESTEP}")
 
 
 def stages():
     out = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
            for t in split.TRAIN]
-    return out + encoders("") + encoders("_gray", GRAY) + [dt(""), dt("_gray", GRAY)]
+    # RGB's chain first, so its DT can be evaluated while the grayscale chain trains
+    return (out + [dt_from_shipped(), dt_from_shipped("_gray", GRAY)] + encoders("") + [dt("")]
+            + encoders("_gray", GRAY) + [dt("_gray", GRAY)])
