@@ -109,7 +109,7 @@ def machine() -> dict:
     model, flags = _cpu()
     described = {
         "cpu": model, "isa": _isa(flags), "os": _os(), "mesa": _mesa(),
-        "pystk2": _version("pystk2"), "jaxlib": _version("jaxlib"),
+        "pystk2": _version("pysupertuxkart2"), "jaxlib": _version("jaxlib"),
         "renderer_cpu_caps": os.environ.get("GALLIUM_OVERRIDE_CPU_CAPS", RENDERER_CPU_CAPS),
         "xla_flags": with_policy_xla_flags(os.environ.get("XLA_FLAGS")),
     }

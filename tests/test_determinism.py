@@ -21,6 +21,10 @@ def test_the_machine_id_follows_what_decides_a_lap(monkeypatch):
         assert determinism.machine() is here and len(here["id"]) == 12
         assert here["renderer_cpu_caps"] == os.environ.get("GALLIUM_OVERRIDE_CPU_CAPS", "avx")
         assert here["xla_flags"].endswith(determinism.POLICY_XLA_FLAGS)
+        # The installed game and jaxlib by their distributions' names (none may read "absent").
+        from importlib import metadata
+        assert here["pystk2"] == metadata.version("pysupertuxkart2") != "absent"
+        assert here["jaxlib"] == metadata.version("jaxlib")
         monkeypatch.setattr(determinism, "_cpu", lambda: ("another cpu", {"avx", "avx2", "fma",
                                                                            "avx512f"}))
         determinism.machine.cache_clear()
