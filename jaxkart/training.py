@@ -296,41 +296,30 @@ def _without_encoder(variables: Mapping) -> dict:
     return {k: {n: v for n, v in tree.items() if n != "encoder"} for k, tree in variables.items()}
 
 
-def _grow_timestep_table(fresh: Mapping, loaded: Mapping, source: str) -> dict:
-    """`loaded` with its timestep embedding table grown to `fresh`'s rows, for a model with a
-    larger model.max_timestep than the checkpoint's: the new rows repeat the last one, so the
-    grown model acts at every timestep as the loaded one did (it clipped timesteps to its table).
-    A smaller table is left alone (require_same_structure then says what differs)."""
-    old = loaded.get("params", {}).get("timestep_embed", {}).get("embedding")
-    new = fresh.get("params", {}).get("timestep_embed", {}).get("embedding")
-    if old is None or new is None or old.shape[1:] != new.shape[1:] or old.shape[0] >= new.shape[0]:
-        return loaded
-    logging.info("init_from=%s: timestep table grown from %d to %d rows (the last row repeated)",
-                 source, old.shape[0], new.shape[0])
-    rows = jnp.concatenate([jnp.asarray(old), jnp.repeat(jnp.asarray(old)[-1:],
-                                                         new.shape[0] - old.shape[0], 0)])
-    params = {**loaded["params"], "timestep_embed": {**loaded["params"]["timestep_embed"],
-                                                     "embedding": rows}}
-    return {**loaded, "params": params}
-
-
-def _gray_stem(fresh: Mapping, loaded: Mapping, source: str) -> dict:
-    """`loaded` (an RGB model) made a grayscale one's start when `fresh` is grayscale: the
-    encoder's first kernel summed over its 3 colour channels, so on a gray frame (R = G = B)
-    the grayscale encoder computes exactly what the RGB one did. Anything else is left alone."""
-    try:
-        old = loaded["params"]["encoder"]["stem_conv"]["kernel"]
-        new = fresh["params"]["encoder"]["stem_conv"]["kernel"]
-    except KeyError:
-        return loaded
-    if old.shape[-2] != 3 or new.shape[-2] != 1 or old.shape[:-2] + old.shape[-1:] != (
-            new.shape[:-2] + new.shape[-1:]):
-        return loaded
-    logging.info("init_from=%s: the RGB stem kernel summed over colours for a grayscale model",
-                 source)
-    encoder = loaded["params"]["encoder"]
-    stem = {**encoder["stem_conv"], "kernel": jnp.sum(jnp.asarray(old), -2, keepdims=True)}
-    params = {**loaded["params"], "encoder": {**encoder, "stem_conv": stem}}
+def _fit_loaded(loaded: dict, model_config, source: str) -> dict:
+    """`loaded` (a checkpoint's variables) adapted to `model_config` where that keeps its
+    behaviour, before any structure check or the frozen encoder's split:
+    - a larger model.max_timestep: the timestep table grown, its last row repeated (the loaded
+      model clipped timesteps there, so the grown one acts as it did at every timestep);
+    - model.grayscale from an RGB checkpoint: the encoder's stem kernel summed over its 3 colour
+      channels (on a gray frame, R = G = B, it computes exactly what the RGB encoder did).
+    Anything else is left for require_same_structure to report."""
+    params = dict(loaded.get("params", {}))
+    table = params.get("timestep_embed", {}).get("embedding")
+    rows = int(model_config.max_timestep)
+    if table is not None and table.shape[0] < rows:
+        logging.info("init_from=%s: timestep table grown from %d to %d rows (the last row "
+                     "repeated)", source, table.shape[0], rows)
+        table = jnp.asarray(table)
+        grown = jnp.concatenate([table, jnp.repeat(table[-1:], rows - table.shape[0], 0)])
+        params["timestep_embed"] = {**params["timestep_embed"], "embedding": grown}
+    stem = params.get("encoder", {}).get("stem_conv", {}).get("kernel")
+    if model_config.grayscale and stem is not None and stem.shape[-2] == 3:
+        logging.info("init_from=%s: the RGB stem kernel summed over colours for a grayscale "
+                     "model", source)
+        encoder = params["encoder"]
+        params["encoder"] = {**encoder, "stem_conv": {
+            **encoder["stem_conv"], "kernel": jnp.sum(jnp.asarray(stem), -2, keepdims=True)}}
     return {**loaded, "params": params}
 
 
@@ -350,11 +339,10 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
     if config.init_from and load_init:
         _, loaded = checkpoints.load_for_inference(config.init_from, "best")
         loaded = {k: loaded.get(k, {}) for k in ("params", "batch_stats")}
+        loaded = _fit_loaded(loaded, config.model, config.init_from)
         if frozen and "encoder" in loaded["params"]:
             encoder = _encoder_variables(loaded, config.init_from)
             loaded = _without_encoder(loaded)
-        loaded = _grow_timestep_table(variables, loaded, config.init_from)
-        loaded = _gray_stem(variables, loaded, config.init_from)
         checkpoints.require_same_structure(
             variables, loaded, f"the best checkpoint of init_from={config.init_from}")
         variables = loaded

@@ -69,6 +69,6 @@ def dt_from_shipped(suffix: str = "", *gray: str) -> dict:
 def stages():
     out = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
            for t in split.TRAIN]
-    # RGB's chain first, so its DT can be evaluated while the grayscale chain trains
+    # each RGB model before its grayscale twin, so it can be evaluated while that trains
     return (out + [dt_from_shipped(), dt_from_shipped("_gray", GRAY)] + encoders("") + [dt("")]
             + encoders("_gray", GRAY) + [dt("_gray", GRAY)])
