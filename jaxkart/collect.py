@@ -58,13 +58,13 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     A group is dict(controller="coach", drift=..., noise_level=..., episodes=N),
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
-    drift=True, target_returns=[...] (dt: cycled over the group's episodes),
-    perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
+    drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
+    target_per_metre=[...]: each times the race's length, read from the game), perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
     episode), episodes=N). Every step of a learner episode stores the coach's
     action as a label ("expert_actions") and whether the coach acted ("expert_acted").
     """
-    specs = []
+    specs, length = [], None
     for group in config.schedule:
         controller = group["controller"]
         if controller not in CONTROLLERS:
@@ -80,8 +80,12 @@ def expand_schedule(config) -> list[EpisodeSpec]:
             beta = float(group.get("beta", 0.0))
             if not 0.0 <= beta <= 1.0:
                 raise ValueError(f"beta must be in [0, 1], not {beta}")
-            if kind == "dt" and not group.get("target_returns"):
-                raise ValueError(f"a DT learner group ({learner}) needs target_returns=[...]")
+            if group.get("target_returns") and group.get("target_per_metre"):
+                raise ValueError(f"a learner group ({learner}) takes target_returns or "
+                                 f"target_per_metre, not both")
+            if kind == "dt" and not (group.get("target_returns") or group.get("target_per_metre")):
+                raise ValueError(f"a DT learner group ({learner}) needs target_returns=[...] or "
+                                 f"target_per_metre=[...]")
             extra = dict(learner=learner, beta=beta,
                          perturb_max_steps=int(group.get("perturb_max_steps", 0)),
                          round=int(group.get("round", 0)),
@@ -93,6 +97,10 @@ def expand_schedule(config) -> list[EpisodeSpec]:
                 raise ValueError(f"steer_scale_min must be in (0, 1], not "
                                  f"{extra['steer_scale_min']}")
         targets = list(group.get("target_returns", [])) or [None]
+        if group.get("target_per_metre"):
+            length = track_length(config.track) if length is None else length
+            targets = [round(float(k) * length * int(config.laps), 1)
+                       for k in group["target_per_metre"]]
         for i in range(int(group["episodes"])):
             index = len(specs)
             target = targets[i % len(targets)]

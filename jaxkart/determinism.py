@@ -1,4 +1,5 @@
-"""What a lap depends on beyond its seed and actions: the machine's instruction set.
+"""What a lap depends on beyond its seed and actions: the machine's instruction set, and the
+renderer's threads under load.
 
 The frames come from Mesa's llvmpipe, which compiles its shaders for the host CPU, and the
 policy's numbers from XLA, which does the same. Measured on this project's machines (an
@@ -10,7 +11,9 @@ AVX-512 Xeon; docs/environment.md, "Frames that depend only on the game"):
   steps (by up to 5e-7, enough to change a lap's step count later); limited to AVX2, none.
 
 So both are pinned at the AVX2 level, which every x86-64 machine here has: a machine with
-AVX-512 draws and decides exactly as one without it. A machine below AVX2, or with another Mesa,
+AVX-512 draws and decides exactly as one without it. llvmpipe also draws without its rasterizer
+threads: with them, a heavily loaded machine sometimes drew a frame differently (6 of 63 laps;
+none of 63 without them). A machine below AVX2, or with another Mesa,
 pystk2 or jaxlib, may still differ; `machine()` describes the one a run was played on, and the
 evaluation report says when its runs come from more than one.
 """
@@ -28,6 +31,12 @@ from importlib import metadata
 # llvmpipe's instruction set: "avx" keeps AVX and AVX2 and turns off AVX-512 (Mesa's
 # GALLIUM_OVERRIDE_CPU_CAPS; read when the game's GL context starts).
 RENDERER_CPU_CAPS = "avx"
+# llvmpipe's rasterizer threads (LP_NUM_THREADS; by default one per core): none, the game's
+# own thread draws. With its threads, under heavy load (two games beside 4 spinning processes)
+# 6 of 63 laps of the shipped DT saw a frame drawn differently from a quiet play's (and then
+# steered differently); without them 0 of 63 (python -m jaxkart.evaluation.stress, session 11).
+# Quiet, both draw the same frames.
+RENDERER_THREADS = "0"
 # XLA CPU flags for a process that runs the policy next to the game: a single-threaded runtime
 # (one action is a few hundred small ops, for which Eigen's thread pool costs more than it saves,
 # and the game needs the other core) with code for AVX2 at most. Set them in XLA_FLAGS before
@@ -47,9 +56,11 @@ def with_policy_xla_flags(xla_flags: str | None) -> str:
 
 
 def pin_renderer() -> None:
-    """Before the game starts its GL context: llvmpipe at RENDERER_CPU_CAPS (unless the user
-    set GALLIUM_OVERRIDE_CPU_CAPS)."""
+    """Before the game starts its GL context: llvmpipe at RENDERER_CPU_CAPS, drawing in the
+    game's thread (RENDERER_THREADS), unless the user set GALLIUM_OVERRIDE_CPU_CAPS or
+    LP_NUM_THREADS."""
     os.environ.setdefault("GALLIUM_OVERRIDE_CPU_CAPS", RENDERER_CPU_CAPS)
+    os.environ.setdefault("LP_NUM_THREADS", RENDERER_THREADS)
 
 
 def _cpu() -> tuple[str, set[str]]:
@@ -111,6 +122,8 @@ def machine() -> dict:
         "cpu": model, "isa": _isa(flags), "os": _os(), "mesa": _mesa(),
         "pystk2": _version("pysupertuxkart2"), "jaxlib": _version("jaxlib"),
         "renderer_cpu_caps": os.environ.get("GALLIUM_OVERRIDE_CPU_CAPS", RENDERER_CPU_CAPS),
+        # not in the id: quiet, threads or none draw the same frames; it decides a loaded lap
+        "renderer_threads": os.environ.get("LP_NUM_THREADS", RENDERER_THREADS),
         "xla_flags": with_policy_xla_flags(os.environ.get("XLA_FLAGS")),
     }
     text = json.dumps({k: described[k] for k in _DECIDING}, sort_keys=True)

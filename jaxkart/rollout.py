@@ -2,22 +2,77 @@
 evaluation and closed-loop rollouts alike.
 
     result = run_episode(env, actor, seed=1234, target_return=500, record=True)
-    result.record   # steps, return, finished, rescues, drift steps, timings (JSON-able)
+    result.record   # steps, return, finished, rescues, drift steps, digests, timings (JSON-able)
     result.arrays   # with record=True: the episode in the store's layout (jaxkart.episode_store)
 
 A start perturbation (`steer_perturbation`) replaces the actor's first actions once the kart can
 move (the evaluation protocol's): the actor still sees every observation and is told, through
 `observe`, what was really executed.
+
+Every record carries `digests` of the whole episode, so two plays of it can be compared
+exactly (jaxkart.evaluation.compare): sha256 over every observed frame ("frames", None
+unrendered), over every observed velocity, rotation, aim point and reward ("state") and over
+every executed action ("actions"), and each running digest's first 12 hex digits every
+`every` steps ("frames_at", ...; DIGEST_EVERY, or JAXKART_DIGEST_EVERY), to tell by which step
+two plays part.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from jaxkart.actors import action_vector
+
+DIGEST_EVERY = 50  # steps between two marks of the running digests (JAXKART_DIGEST_EVERY)
+
+
+class EpisodeDigest:
+    """Running sha256 digests of an episode, in three streams: the frames it observed, the
+    state it observed (velocity, rotation, aim point, reward) and the actions executed; each
+    marked every `every` steps. A mark after step s covers observations 0..s and actions
+    0..s-1, so two plays that part first at step s in "frames" saw a different frame s."""
+
+    STREAMS = ("frames", "state", "actions")
+
+    def __init__(self, rendered: bool, every: int | None = None):
+        self.every = int(every or os.environ.get("JAXKART_DIGEST_EVERY") or DIGEST_EVERY)
+        if self.every < 1:
+            raise ValueError(f"JAXKART_DIGEST_EVERY must be at least 1, not {self.every}")
+        self.hashes = {k: hashlib.sha256() for k in self.STREAMS if rendered or k != "frames"}
+        self.marks: dict[str, list[str]] = {k: [] for k in self.hashes}
+
+    def observe(self, obs: dict, info: dict, reward: float | None = None) -> None:
+        if "frames" in self.hashes:
+            self.hashes["frames"].update(np.ascontiguousarray(obs["image"]).tobytes())
+        state = self.hashes["state"]
+        for value in (obs["velocity"], obs["rotation"], info.get("aim")):
+            if value is not None:
+                state.update(np.asarray(value, np.float32).tobytes())
+        if reward is not None:
+            state.update(np.float64(reward).tobytes())
+
+    def act(self, executed: dict | None) -> None:
+        if executed is not None:
+            self.hashes["actions"].update(action_vector(executed).tobytes())
+
+    def mark(self, steps: int, force: bool = False) -> None:
+        if force or steps % self.every == 0:
+            for k, h in self.hashes.items():
+                self.marks[k].append(h.copy().hexdigest()[:12])
+
+    def record(self, steps: int) -> dict:
+        if steps % self.every:
+            self.mark(steps, force=True)  # the end
+        out = {"every": self.every}
+        for k in self.STREAMS:
+            out[k] = self.hashes[k].hexdigest() if k in self.hashes else None
+            out[f"{k}_at"] = self.marks.get(k)
+        return out
 
 
 @dataclass
@@ -41,6 +96,8 @@ def run_episode(env, actor, *, seed: int, target_return: float | None = None,
     start = time.monotonic()
     obs, info = env.reset(seed=seed)
     actor.reset(seed, target_return)
+    digest = EpisodeDigest(bool(env.render_images))
+    digest.observe(obs, info)
     if frames is not None:
         frames.append(obs["image"])
     pending = list(steer_perturbation) if steer_perturbation is not None else []
@@ -81,6 +138,9 @@ def run_episode(env, actor, *, seed: int, target_return: float | None = None,
         t3 = time.perf_counter()
         actor.observe(executed, reward)
         actor_s += time.perf_counter() - t3
+        digest.act(executed)
+        digest.observe(obs, info, reward)
+        digest.mark(int(info["steps"]))
         if record:
             keep("actions", action_vector(executed))
             keep("rewards", reward)
@@ -98,7 +158,7 @@ def run_episode(env, actor, *, seed: int, target_return: float | None = None,
               "rescues": int(info["rescues"]), "distance": float(info["distance"]),
               "finish_time": info["finish_time"], "drift_steps": drift_steps,
               "perturb_steps": perturbed, "perturb_start": perturb_start,
-              "wall_s": round(wall, 3),
+              "digests": digest.record(int(info["steps"])), "wall_s": round(wall, 3),
               "steps_per_s": round(info["steps"] / wall, 1) if wall > 0 else None,
               "actor_s": round(actor_s, 3), "env_s": round(env_s, 3)}
     arrays = None

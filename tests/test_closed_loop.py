@@ -150,6 +150,63 @@ def test_episode_loop_aligns_steps_and_applies_the_perturbation():
     assert record["actor_s"] >= 0 and record["env_s"] >= 0
 
 
+class RenderedFakeEnv(FakeEnv):
+    """FakeEnv with frames: frame t is all t, except that `glitch` (a step) draws one pixel
+    differently, as a renderer's race would."""
+
+    render_images = True
+    glitch = None
+
+    def _obs(self):
+        image = np.full((2, 2, 3), self.t % 256, np.uint8)
+        if self.t == self.glitch:
+            image[0, 0, 0] ^= 1
+        return dict(super()._obs(), image=image)
+
+
+def test_episode_digests_find_one_changed_pixel_and_where_two_plays_part(monkeypatch):
+    from jaxkart.evaluation.compare import comparable, parting_step
+
+    def play(env, steer=0.25):
+        return rollout.run_episode(env, Constant(steer, "a"), seed=0).record
+
+    first, again = play(RenderedFakeEnv(120)), play(RenderedFakeEnv(120))
+    assert comparable(first) == comparable(again) and first["digests"]["frames"]
+    # a mark every 50 steps and one at the end
+    assert first["digests"]["every"] == 50
+    assert all(len(first["digests"][f"{k}_at"]) == 3 for k in ("frames", "state", "actions"))
+    glitched = RenderedFakeEnv(120)
+    glitched.glitch = 77
+    other = play(glitched)
+    # one bit of one frame: the same lap in every other field, and the frames part by step 100
+    assert other["digests"]["frames"] != first["digests"]["frames"]
+    assert {k: other["digests"][k] for k in ("state", "actions", "state_at", "actions_at")} == {
+        k: first["digests"][k] for k in ("state", "actions", "state_at", "actions_at")}
+    assert other["steps"] == first["steps"] and comparable(other) != comparable(first)
+    assert parting_step(first, other) == 100 and parting_step(first, other, "state") is None
+    # marked every step, the exact step: frame 77; a different action parts from step 1 (the
+    # action of step 0), and the state it leads to (the reward) at the same step
+    monkeypatch.setenv("JAXKART_DIGEST_EVERY", "1")
+    fine, fine_glitched = play(RenderedFakeEnv(120)), play(glitched)
+    assert len(fine["digests"]["frames_at"]) == 120
+    assert parting_step(fine, fine_glitched) == 77
+    steered = play(RenderedFakeEnv(120), steer=0.5)
+    assert parting_step(fine, steered, "actions") == 1 == parting_step(fine, steered, "state")
+    assert parting_step(fine, steered, "frames") is None
+    # marks at different intervals: the whole digests are compared, not the marks
+    assert comparable(fine, first) == comparable(first, fine)
+    assert parting_step(fine, first) is None
+    unrendered = play(FakeEnv(120))
+    assert unrendered["digests"]["frames"] is None and unrendered["digests"]["frames_at"] is None
+    assert unrendered["digests"]["actions"] == fine["digests"]["actions"]
+    # records written before the digests existed compare on their other fields
+    old = {k: v for k, v in first.items() if k != "digests"}
+    assert comparable(first, old) == comparable(old, first)
+    monkeypatch.setenv("JAXKART_DIGEST_EVERY", "0")
+    with pytest.raises(ValueError, match="at least 1"):
+        play(FakeEnv(3))
+
+
 def test_schedule_learner_groups_and_their_record():
     class Config:
         base_seed = 100
@@ -181,6 +238,26 @@ def test_schedule_learner_groups_and_their_record():
         Config.schedule = [bad]
         with pytest.raises(ValueError, match=match):
             collect.expand_schedule(Config)
+
+
+def test_schedule_targets_per_metre_come_from_the_track_length(monkeypatch):
+    asked = []
+    monkeypatch.setattr(collect, "track_length", lambda track: asked.append(track) or 1000.0)
+
+    class Config:
+        base_seed, track, laps = 0, "zengarden", 2
+        schedule = [dict(controller="learner", learner="dt:runs/x", beta=0.5,
+                         target_per_metre=[0.3, 0.35], episodes=3),
+                    dict(controller="learner", learner="dt:runs/x", target_per_metre=[0.4],
+                         episodes=1)]
+
+    specs = collect.expand_schedule(Config)
+    assert [s.target_return for s in specs] == [600.0, 700.0, 600.0, 800.0]
+    assert asked == ["zengarden"]  # read from the game once
+    Config.schedule = [dict(controller="learner", learner="dt:runs/x", target_returns=[1],
+                            target_per_metre=[0.3], episodes=1)]
+    with pytest.raises(ValueError, match="not both"):
+        collect.expand_schedule(Config)
 
 
 def _collect(tmp_path, store, schedule, max_steps=80, workers=1, base_seed=0):

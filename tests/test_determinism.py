@@ -71,3 +71,32 @@ def test_the_renderer_runs_at_avx2_at_most():
     assert "util_cpu_caps.has_avx512f = 0" in out and "has_avx512f = 1" not in out, out[-3000:]
     if determinism.machine()["isa"] == "avx2":
         assert "util_cpu_caps.has_avx2 = 1" in out
+
+
+THREADS = """
+import os
+from jaxkart.env import SuperTuxKartEnv
+env = SuperTuxKartEnv(render=True, max_steps=5)
+env.reset(seed=1)
+env.step({"steer": 0.0, "acceleration": 1.0, "drift": 0, "brake": 0})
+names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+print("RASTERIZERS", sum(n.startswith("llvmpipe") for n in names), os.environ["LP_NUM_THREADS"])
+env.close()
+"""
+
+
+@pytest.mark.game
+def test_the_renderer_draws_in_the_games_thread_unless_told_otherwise():
+    # Rasterizer threads drew a frame differently under heavy load (jaxkart.determinism).
+    def rasterizers(**extra):
+        env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"} | extra
+        proc = subprocess.run([sys.executable, "-c", THREADS], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=300)
+        lines = [x for x in proc.stdout.splitlines() if x.startswith("RASTERIZERS ")]
+        assert proc.returncode == 0 and lines, (proc.stdout + proc.stderr)[-3000:]
+        return lines[-1].split()[1:]
+
+    assert rasterizers() == ["0", "0"]
+    assert rasterizers(LP_NUM_THREADS="2") == ["2", "2"]  # a user's choice is kept
+    determinism.machine.cache_clear()
+    assert determinism.machine()["renderer_threads"] == os.environ.get("LP_NUM_THREADS", "0")

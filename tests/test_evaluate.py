@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxkart.evaluation import checks, episodes, report
+from jaxkart.evaluation import checks, compare, episodes, report
 from jaxkart.evaluation.protocol import (
     UNPERTURBED,
     EvaluationError,
@@ -267,11 +267,10 @@ def test_short_evaluation_tables_plots_resumption(tmp_path):
     assert {k: runs_after[k] for k in runs_before} == runs_before
     # Redone runs are the same runs: the coach is deterministic, and every race (the AI's too)
     # depends on its seed alone, whatever races its worker ran before.
-    timing = ("wall_s", "steps_per_s", "actor_s", "env_s")
     for redone, original in ((record("coach", "run_0001"), coach[1]),
                              (record("ai", "unperturbed"), ai_unperturbed)):
-        assert ({k: v for k, v in redone.items() if k not in timing}
-                == {k: v for k, v in original.items() if k not in timing})
+        assert compare.comparable(redone) == compare.comparable(original)
+        assert redone["digests"]["actions"] == original["digests"]["actions"]
     markdown = (out / "results.md").read_text()
     for heading in ("## Steps", "## Returns", "## Unperturbed lap"):  # each run counted once
         assert [r[0] for r in table_rows(markdown, heading)] == ["coach", "coach_drift", "ai"]
@@ -448,13 +447,11 @@ def test_two_shards_in_parallel_fill_one_evaluation(tmp_path):
     assert [p.returncode for p in procs] == [0, 0], [o[1][-500:] for o in outs]
     # 2 controllers x (2 runs + the unperturbed lap): 3 runs per shard.
     assert all("of them): 0 done, 3 to run" in o[0] for o in outs), [o[0] for o in outs]
-    timing = {"wall_s", "steps_per_s", "actor_s", "env_s"}
     for controller in ("coach", "coach_drift"):
         for name in ("run_0000", "run_0001", UNPERTURBED):
             a, b = (json.loads((tmp_path / d / "runs" / controller / f"{name}.json").read_text())
                     for d in ("whole", "shared"))
-            assert {k: v for k, v in a.items() if k not in timing} == {
-                k: v for k, v in b.items() if k not in timing}
+            assert compare.comparable(a) == compare.comparable(b)
     whole = (tmp_path / "whole" / "results.md").read_text()
     assert (tmp_path / "shared" / "results.md").read_text() == whole
     # A bad shard is one line and writes nothing.

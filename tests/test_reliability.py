@@ -842,11 +842,10 @@ def test_evaluation_killed_at_five_points_keeps_its_runs(tmp_path):
     assert job.finish() == 0, "".join(job.output)[-3000:]
     # finished runs were kept as they were, not redone
     assert {p: (Path(p).stat().st_ino, Path(p).stat().st_mtime_ns) for p in kept} == kept
-    timing = ("wall_s", "steps_per_s", "actor_s", "env_s")
+    from jaxkart.evaluation.compare import comparable
 
     def records(directory):
-        return {str(p.relative_to(directory)): {k: v for k, v in json.loads(p.read_text()).items()
-                                                if k not in timing}
+        return {str(p.relative_to(directory)): comparable(json.loads(p.read_text()))
                 for p in sorted((directory / "runs").rglob("*.json"))}
 
     assert records(out) == records(straight) and len(records(out)) == 12

@@ -11,8 +11,6 @@ from jaxkart import determinism
 from jaxkart import evaluate as ev
 from jaxkart.evaluation import compare
 
-TIMING = ("wall_s", "steps_per_s", "actor_s", "env_s")
-
 
 @pytest.mark.game
 def test_a_dt_evaluation_rerun_reproduces_every_run(dt_workdir, tmp_path):
@@ -30,9 +28,9 @@ def test_a_dt_evaluation_rerun_reproduces_every_run(dt_workdir, tmp_path):
     assert "Every run was played on machine" in (tmp_path / "second" / "results.md").read_text()
     assert len(first) == 2 and first.keys() == second.keys()
     for key in first:
-        a = {k: v for k, v in first[key].items() if k not in TIMING}
-        b = {k: v for k, v in second[key].items() if k not in TIMING}
-        assert a == b, key
+        assert compare.comparable(first[key]) == compare.comparable(second[key]), key
+        # every frame was the same: the digests are compared, and the lap was rendered
+        assert first[key]["digests"]["frames"] and first[key]["digests"]["actions_at"], key
     # Its perturbed and unperturbed runs differ (the driving depends on what it does and
     # sees), so the comparison above can fail.
     assert first["runs/tiny/run_0000.json"]["return"] != first["runs/tiny/unperturbed.json"][
@@ -45,3 +43,41 @@ def test_a_dt_evaluation_rerun_reproduces_every_run(dt_workdir, tmp_path):
     assert compare.main([str(tmp_path / "first"), str(tmp_path / "second")]) == 1
     assert compare.compare(tmp_path / "first", tmp_path / "second")["tiny"]["different"] == [
         "tiny/run_0000.json (steps)"]
+
+
+@pytest.mark.game
+def test_the_stress_harness_plays_under_load_and_finds_a_changed_lap(tmp_path, capsys):
+    from jaxkart.evaluation import stress
+
+    out = tmp_path / "stress"
+    summary = stress.run(["coach"], out, conditions=["quiet", "busy1_lp2"], repeats=2, runs=1,
+                         workers=2, quiet=True)
+    row = summary["conditions"]["busy1_lp2"]
+    # two loaded plays of (1 run + the unperturbed lap), each lap the quiet one exactly
+    assert row["plays"] == 2 and row["laps"] == 4
+    assert row["frames_differ"] == row["state_differs"] == row["actions_differ"] == 0
+    assert row["steps_differ"] == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "busy1_lp2_0", "busy1_lp2_1", "quiet_0", "stress.json", "stress.md"]
+    # the spinners are gone and LP_NUM_THREADS is as it was
+    assert "LP_NUM_THREADS" not in __import__("os").environ
+    # A lap that did something else is found, with the step by which it parted; a rerun plays
+    # nothing (every play is complete) and only compares.
+    changed = out / "busy1_lp2_1" / "runs" / "coach" / "run_0000.json"
+    record = json.loads(changed.read_text())
+    # marked every step: the actions part at step 100
+    assert len(record["digests"]["actions_at"]) == record["steps"]
+    record["digests"]["actions_at"][99:] = ["0" * 12] * (record["steps"] - 99)
+    record["digests"]["actions"] = "0" * 64
+    changed.write_text(json.dumps(record))
+    before = changed.stat().st_mtime_ns
+    again = stress.run(["coach"], out, conditions=["quiet", "busy1_lp2"], repeats=2, runs=1,
+                       workers=2, quiet=True)["conditions"]["busy1_lp2"]
+    assert changed.stat().st_mtime_ns == before
+    assert again["actions_differ"] == 1 and again["frames_differ"] == again["state_differs"] == 0
+    [differing] = again["differing"]["busy1_lp2_1"]
+    assert differing["run"] == "coach/run_0000.json" and differing["actions_part_at"] == 100
+    assert differing["frames_part_at"] is None and differing["state_part_at"] is None
+    assert "coach/run_0000.json" in (out / "stress.md").read_text()
+    with pytest.raises(stress.StressError, match="quiet or busyN"):
+        stress.run(["coach"], out, conditions=["quiet", "loud"], repeats=1, runs=1, workers=1)

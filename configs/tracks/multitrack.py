@@ -66,9 +66,24 @@ def dt_from_shipped(suffix: str = "", *gray: str) -> dict:
                  f"--config.model.max_timestep={MAX_TIMESTEP}")
 
 
+def shipped_frozen() -> dict:
+    """The shipped lighthouse DT trained on every training track with its encoder frozen (the
+    embeddings cached): the learner of the first DAgger round (configs/tracks/dagger.py)."""
+    return train("drift_shipped_frozen", "configs/drift.py", f"--config.init_from={SHIPPED}",
+                 "--config.model.frozen_encoder=True", "--config.model.context_length=60",
+                 "--config.data.window=sliding", "--config.data.batch_size=16",
+                 "--config.optim.learning_rate=1e-4", "--config.optim.warmup_steps=20",
+                 "--config.optim.schedule=cosine", "--config.optim.end_learning_rate_fraction=0.1",
+                 "--config.train.steps=1000", "--config.train.eval_every=250",
+                 "--config.train.checkpoint_every=250", "--config.train.max_eval_batches=20",
+                 f"--config.model.max_timestep={MAX_TIMESTEP}",
+                 f"--config.embedding_cache={R}/embeddings_shipped")
+
+
 def stages():
     out = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
            for t in split.TRAIN]
     # each RGB model before its grayscale twin, so it can be evaluated while that trains
-    return (out + [dt_from_shipped(), dt_from_shipped("_gray", GRAY)] + encoders("") + [dt("")]
+    return (out + [shipped_frozen(), dt_from_shipped(), dt_from_shipped("_gray", GRAY)]
+            + encoders("") + [dt("")]
             + encoders("_gray", GRAY) + [dt("_gray", GRAY)])

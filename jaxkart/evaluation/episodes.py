@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import subprocess
 import warnings
@@ -144,6 +145,7 @@ def run_job(job: EpisodeJob) -> dict:
             raise FatalEvaluationError(f"{spec.name}: {e}") from None
         raise
     actor = _WORKER["actors"][spec.name]
+    _WORKER["races"] = _WORKER.get("races", 0) + 1
     steers = (perturbation(job.seed, protocol.perturb_max_steps)
               if job.perturb and spec.perturbable else None)
     frames = [] if job.video_path else None
@@ -154,7 +156,9 @@ def run_job(job: EpisodeJob) -> dict:
               "run": UNPERTURBED if job.run is None else job.run,
               "perturbed": bool(job.perturb and spec.perturbable), **record,
               "checkpoint_step": spec.checkpoint_step, "rendered": job.render,
-              "machine": determinism.machine()["id"]}
+              "machine": determinism.machine()["id"],
+              # which process played it, as its how-manieth race (not part of the lap)
+              "worker": {"pid": os.getpid(), "race": _WORKER["races"]}}
     if spec.kind == "dt":
         record["target_return"] = target_return
         record["drift_threshold"] = spec.drift_threshold or 0.0
