@@ -92,9 +92,33 @@ def test_the_models_join_every_tracks_evaluation_rgb_first():
     # The DTs' timestep table covers the longest time limit of any track (the committed table's).
     limits = [r["time_limit"] for r in
               json.loads((ROOT / "results/tracks/results.json").read_text())["rows"]]
-    dts = [s for s in experiment.load_stages("configs/tracks/multitrack.py")
-           if s["config"] == "configs/drift.py"]
-    assert len(dts) == 4 and max(limits) > 2000
+    from configs.tracks import dagger
+
+    dts = [s for f in ("configs/tracks/multitrack.py", "configs/tracks/dagger.py")
+           for s in experiment.load_stages(f) if s["config"] == "configs/drift.py"]
+    assert len(dts) == 5 + dagger.ROUNDS and max(limits) > 2000
     for s in dts:
         assert f"--config.model.max_timestep={multitrack.MAX_TIMESTEP}" in s["args"]
     assert multitrack.MAX_TIMESTEP >= max(limits)
+
+
+def test_dagger_rounds_chain_learners_and_seeds_on_the_training_tracks_only():
+    from configs.tracks import dagger, split
+
+    one, two = dagger.get_config("zengarden_1"), dagger.get_config("zengarden_2")
+    [g1], [g2] = one.schedule, two.schedule
+    assert (g1["beta"], g2["beta"]) == (0.5, 0.25)
+    assert g1["learner"] == f"dt:{dagger.workdir(0)}" and g2["learner"] == f"dt:{dagger.workdir(1)}"
+    assert g1["target_per_metre"] == list(dagger.TARGETS_PER_METRE)
+    seeds = {dagger.get_config(f"{t}_{n}").base_seed + i for t in split.TRAIN
+             for n in range(1, dagger.ROUNDS + 1) for i in range(dagger.EPISODES)}
+    assert len(seeds) == len(split.TRAIN) * dagger.ROUNDS * dagger.EPISODES
+    assert min(seeds) >= 80_000  # never an evaluation's (1234 + r) or a screen's (9000 + r)
+    for bad in ("black_forest_1", "zengarden_0", "zengarden"):
+        with pytest.raises(ValueError, match="training track"):
+            dagger.get_config(bad)
+    # round 2 trains on the coach laps and both rounds' laps, from round 1's model
+    stage = dagger.train_round(2)
+    stores = next(a for a in stage["args"] if a.startswith("--config.data.store=")).split("=")[1]
+    assert len(stores.split(",")) == 3 * len(split.TRAIN)
+    assert f"--config.init_from={dagger.workdir(1)}" in stage["args"]
