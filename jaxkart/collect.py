@@ -59,7 +59,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
-    target_per_metre=[...]: each times the race's length, read from the game), perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
+    target_per_metre=[...]: each times the race's length, read from the game),
+    perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
     episode), episodes=N). Every step of a learner episode stores the coach's
     action as a label ("expert_actions") and whether the coach acted ("expert_acted").

@@ -81,3 +81,21 @@ def test_the_stress_harness_plays_under_load_and_finds_a_changed_lap(tmp_path, c
     assert "coach/run_0000.json" in (out / "stress.md").read_text()
     with pytest.raises(stress.StressError, match="quiet or busyN"):
         stress.run(["coach"], out, conditions=["quiet", "loud"], repeats=1, runs=1, workers=1)
+
+
+@pytest.mark.game
+def test_trace_prints_a_controllers_steps_as_its_evaluation_plays_them(tmp_path, capsys):
+    from jaxkart.evaluation import trace
+
+    assert trace.main(["--controller", "coach_drift", "--seed", "1234", "--steps", "60",
+                       "--every", "10"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("coach_drift on lighthouse, seed 1234: 60 steps")
+    assert [int(x.split()[0]) for x in lines[2:]] == [0, 10, 20, 30, 40, 50]
+    # the same episode as an evaluation's unperturbed lap of that seed, to the action
+    record, _ = trace.trace("coach_drift", track="lighthouse", seed=1234, steps=60)
+    ev.evaluate(["coach_drift"], tmp_path / "eval", runs=1, max_steps=60, workers=1, quiet=True)
+    lap = json.loads((tmp_path / "eval/runs/coach_drift/unperturbed.json").read_text())
+    assert record["digests"]["actions"] == lap["digests"]["actions"]
+    assert trace.main(["--controller", "nope:x", "--steps", "5"]) == 2
+    assert "trace: error:" in capsys.readouterr().err

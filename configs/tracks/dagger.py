@@ -57,17 +57,9 @@ def train_round(n: int) -> dict:
     return dict(name=f"dagger_r{n}", run="train", config="configs/drift.py",
                 workdir=workdir(n), args=[
                     "--config.train.progress_bar=False", f"--config.data.store={','.join(stores)}",
-                    f"--config.init_from={workdir(n - 1)}",
-                    "--config.model.frozen_encoder=True", "--config.model.context_length=60",
-                    "--config.data.window=sliding", "--config.data.batch_size=16",
-                    "--config.data.action_labels=expert_steer",
-                    "--config.optim.learning_rate=1e-4", "--config.optim.warmup_steps=20",
-                    "--config.optim.schedule=cosine",
-                    "--config.optim.end_learning_rate_fraction=0.1",
-                    "--config.train.steps=600", "--config.train.eval_every=200",
-                    "--config.train.checkpoint_every=100", "--config.train.max_eval_batches=20",
-                    f"--config.model.max_timestep={multitrack.MAX_TIMESTEP}",
-                    f"--config.embedding_cache={multitrack.R}/embeddings_shipped"])
+                    f"--config.init_from={workdir(n - 1)}", *multitrack.FROZEN_SHIPPED,
+                    "--config.data.action_labels=expert_steer", "--config.train.steps=600",
+                    "--config.train.eval_every=200", "--config.train.checkpoint_every=100"])
 
 
 def stages():

@@ -66,18 +66,23 @@ def dt_from_shipped(suffix: str = "", *gray: str) -> dict:
                  f"--config.model.max_timestep={MAX_TIMESTEP}")
 
 
+# The shipped DT trained on with its encoder frozen (the embeddings cached): drift_shipped_frozen
+# here and every DAgger round of configs/tracks/dagger.py.
+FROZEN_SHIPPED = ["--config.model.frozen_encoder=True", "--config.model.context_length=60",
+                  "--config.data.window=sliding", "--config.data.batch_size=16",
+                  "--config.optim.learning_rate=1e-4", "--config.optim.warmup_steps=20",
+                  "--config.optim.schedule=cosine",
+                  "--config.optim.end_learning_rate_fraction=0.1",
+                  "--config.train.max_eval_batches=20", f"--config.model.max_timestep={MAX_TIMESTEP}",
+                  f"--config.embedding_cache={R}/embeddings_shipped"]
+
+
 def shipped_frozen() -> dict:
-    """The shipped lighthouse DT trained on every training track with its encoder frozen (the
-    embeddings cached): the learner of the first DAgger round (configs/tracks/dagger.py)."""
+    """The shipped lighthouse DT trained on every training track with its encoder frozen: the
+    learner of the first DAgger round (configs/tracks/dagger.py)."""
     return train("drift_shipped_frozen", "configs/drift.py", f"--config.init_from={SHIPPED}",
-                 "--config.model.frozen_encoder=True", "--config.model.context_length=60",
-                 "--config.data.window=sliding", "--config.data.batch_size=16",
-                 "--config.optim.learning_rate=1e-4", "--config.optim.warmup_steps=20",
-                 "--config.optim.schedule=cosine", "--config.optim.end_learning_rate_fraction=0.1",
-                 "--config.train.steps=1000", "--config.train.eval_every=250",
-                 "--config.train.checkpoint_every=250", "--config.train.max_eval_batches=20",
-                 f"--config.model.max_timestep={MAX_TIMESTEP}",
-                 f"--config.embedding_cache={R}/embeddings_shipped")
+                 *FROZEN_SHIPPED, "--config.train.steps=1000", "--config.train.eval_every=250",
+                 "--config.train.checkpoint_every=250")
 
 
 def stages():

@@ -5,8 +5,7 @@
 Every field of each run record is compared but the timings, the machine's id and the worker
 (the episode's digests too: every frame it saw and everything it did), and where two plays of
 a lap differ, the step by which they parted; a run that only one directory holds is listed as
-missing. Exit status 0 when every run both hold is
-identical, 1 otherwise.
+missing. Exit status 0 when every run both hold is identical, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -15,9 +14,11 @@ import json
 import sys
 from pathlib import Path
 
+from jaxkart.rollout import EpisodeDigest
+
 # What a rerun may change: the timings, the machine's id, the video's path, the worker.
 IGNORED = ("wall_s", "steps_per_s", "actor_s", "env_s", "machine", "video", "worker")
-STREAMS = ("frames", "state", "actions")  # the episode's digests (jaxkart.rollout)
+STREAMS = EpisodeDigest.STREAMS  # the episode's digests
 
 
 def comparable(record: dict, other: dict | None = None) -> dict:

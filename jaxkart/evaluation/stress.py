@@ -6,8 +6,8 @@ compares every lap, frame by frame, with a quiet reference.
 
 A condition is `quiet` or `busyN` (N processes spinning on the CPU beside the evaluation's
 workers), optionally with `_lpM` (LP_NUM_THREADS=M in the workers: llvmpipe with M rasterizer
-threads; without it, the project's pin, none: jaxkart.determinism). The first condition is the reference, played once; every other one `--repeats`
-times, the repeats interleaved (condition A, B, A, B, ...) so a drift of the machine hits both
+threads; without it, the project's pin, none: jaxkart.determinism). The first condition is the
+reference, played once; every other one `--repeats` times, the repeats interleaved (condition A, B, A, B, ...) so a drift of the machine hits both
 alike. Each play is an ordinary evaluation (evaluate.py's protocol, `--workers` workers) in
 `out/<condition>_<i>`, resumable as evaluations are: rerunning the command plays only what is
 missing. Then every run is compared with the reference's (jaxkart.evaluation.compare: every
