@@ -48,8 +48,9 @@ class Actor:
 class CoachActor(Actor):
     """The aim-point coach (`controllers.Coach`): exact aim point from privileged state."""
 
-    def __init__(self, drift: bool = True, noise_level: float = 0.0):
-        self.coach = controllers.Coach(drift=drift, noise_level=noise_level)
+    def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0):
+        self.coach = controllers.Coach(drift=drift, noise_level=noise_level,
+                                       drift_hold=drift_hold)
         self.name = "coach"
 
     def reset(self, seed, target_return=None):

@@ -46,6 +46,7 @@ class EpisodeSpec:
     round: int = 0  # the closed-loop round that collected it (bookkeeping)
     steer_noise: float = 0.0  # exploration: the learner's correlated steer noise, max sigma
     steer_scale_min: float = 1.0  # exploration: the learner's steer times U(this, 1) per episode
+    drift_hold: int = 0  # coach only: exploration, its drifts held U{1..this} steps (0: none)
 
 
 CONTROLLERS = ("coach", "ai", "learner")
@@ -55,7 +56,8 @@ LEARNER_KINDS = ("dt", "planner")
 def expand_schedule(config) -> list[EpisodeSpec]:
     """The schedule's groups, in order, as a flat list of episodes with seeds base_seed + i.
 
-    A group is dict(controller="coach", drift=..., noise_level=..., episodes=N),
+    A group is dict(controller="coach", drift=..., noise_level=..., episodes=N) (optional
+    drift_hold=30: exploration of how long the coach holds a drift, controllers.Coach),
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
@@ -97,6 +99,12 @@ def expand_schedule(config) -> list[EpisodeSpec]:
             if not 0.0 < extra["steer_scale_min"] <= 1.0:
                 raise ValueError(f"steer_scale_min must be in (0, 1], not "
                                  f"{extra['steer_scale_min']}")
+        if int(group.get("drift_hold", 0)):
+            if controller != "coach" or not group.get("drift", True):
+                raise ValueError("drift_hold=N applies to coach groups with drift=True only")
+            if int(group["drift_hold"]) < 0:
+                raise ValueError(f"drift_hold must be >= 0, not {group['drift_hold']}")
+            extra["drift_hold"] = int(group["drift_hold"])
         targets = list(group.get("target_returns", [])) or [None]
         if group.get("target_per_metre"):
             length = track_length(config.track) if length is None else length
@@ -116,7 +124,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
-                            "steer_noise", "steer_scale_min")}
+                            "steer_noise", "steer_scale_min", "drift_hold")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -161,9 +169,10 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
 
     if spec.controller == "ai":
         return actors.GameAIActor(difficulty=difficulty)
-    coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
     if spec.controller == "coach":
-        return coach
+        return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level,
+                                 drift_hold=spec.drift_hold)
+    coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
     learner = _learner(spec.learner)
     if spec.steer_noise > 0 or spec.steer_scale_min < 1:
         learner = actors.ExplorationActor(learner, spec.steer_noise,
@@ -296,6 +305,8 @@ def _episode_mismatch(meta: dict, spec: EpisodeSpec | None, race: dict) -> str |
         expected["controller"] = spec.controller
     if spec.controller == "coach":
         expected.update(drift=spec.drift, noise_level=spec.noise_level)
+        if spec.drift_hold:
+            expected["drift_hold"] = spec.drift_hold
     if spec.controller == "learner":
         expected.update(learner=spec.learner, round=spec.round)
     for key, value in expected.items():

@@ -240,6 +240,28 @@ def test_schedule_learner_groups_and_their_record():
             collect.expand_schedule(Config)
 
 
+def test_schedule_drift_hold_reaches_the_coach_and_its_record():
+    class Config:
+        base_seed = 0
+        schedule = [dict(controller="coach", drift=True, noise_level=0.5, drift_hold=30,
+                         episodes=2)]
+
+    specs = collect.expand_schedule(Config)
+    assert [s.drift_hold for s in specs] == [30, 30]
+    assert collect.spec_record(specs[0])["drift_hold"] == 30
+    actor = collect.make_actor(specs[0], difficulty=0)
+    assert actor.coach.drift_hold == 30 and actor.coach.noise_level == 0.5
+    meta = {"index": 0, "seed": 0, "controller": "coach", "drift": True, "noise_level": 0.5,
+            "drift_hold": 20}
+    assert "drift_hold=20" in collect._episode_mismatch(meta, specs[0], {})
+    for bad in (dict(controller="coach", drift=False, drift_hold=10, episodes=1),
+                dict(controller="learner", learner="planner:x", drift_hold=10, episodes=1),
+                dict(controller="coach", drift=True, drift_hold=-2, episodes=1)):
+        Config.schedule = [bad]
+        with pytest.raises(ValueError, match="drift_hold"):
+            collect.expand_schedule(Config)
+
+
 def test_schedule_targets_per_metre_come_from_the_track_length(monkeypatch):
     asked = []
     monkeypatch.setattr(collect, "track_length", lambda track: asked.append(track) or 1000.0)

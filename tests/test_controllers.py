@@ -233,3 +233,59 @@ def test_describe_records_what_the_episode_used():
     assert info["noise_level"] == 0.5 and info["noise"] == [float(x) for x in coach.noise]
     assert GameAI(difficulty=2).describe() == {"controller": "ai", "difficulty": 2}
     assert GameAI.env_controller == "ai"  # the environment, not act(), drives the AI
+
+
+# --- drift-hold exploration ------------------------------------------------------------------------
+
+def _drift_run(coach: Coach, seed: int, aims: list[float], speed: float = 16.0) -> list[dict]:
+    coach.reset(seed)
+    return [coach.act(observation(speed), {"aim": np.array([a, 0.0])}) for a in aims]
+
+
+def test_drift_hold_keeps_a_started_drift_then_cools_down():
+    # One step calls for a drift (|aim_x| 0.3), then the aim point is ahead again for 80 steps.
+    aims = [0.3] + [0.0] * 80
+    plain = _drift_run(Coach(drift=True), 7, aims)
+    assert [a["drift"] for a in plain] == [1] + [0] * 80  # the heuristic lets go at once
+    lengths = set()
+    for seed in range(40):
+        coach = Coach(drift=True, drift_hold=30)
+        drifts = [a["drift"] for a in _drift_run(coach, seed, aims)]
+        held = drifts.index(0)  # the drift is one unbroken run from the first step
+        assert 1 <= held <= 30 and not any(drifts[held:])
+        described = coach.describe()
+        assert described["drift_holds"] == 1 and described["drift_hold"] == 30
+        assert described["hold_steps"] == held and 0 <= described["cooldown_steps"] <= 20
+        lengths.add(held)
+        # nothing but the drift flag changes
+        for a, b in zip(_drift_run(Coach(drift=True, drift_hold=30), seed, aims), plain):
+            assert {k: a[k] for k in ("steer", "acceleration", "brake")} == {
+                k: b[k] for k in ("steer", "acceleration", "brake")}
+    assert len(lengths) > 10  # drawn per episode, U{1..30}
+    assert _drift_run(Coach(drift=True, drift_hold=30), 3, aims) == _drift_run(
+        Coach(drift=True, drift_hold=30), 3, aims)  # a seed is one episode
+
+
+def test_drift_hold_cooldown_blocks_new_drifts_and_noise_is_unchanged():
+    aims = [0.3] * 200  # the heuristic wants to drift all the time
+    coach = Coach(drift=True, drift_hold=10)
+    drifts = np.array([a["drift"] for a in _drift_run(coach, 1, aims)])
+    starts = np.flatnonzero(np.diff(np.concatenate([[0], drifts])) == 1)
+    ends = np.flatnonzero(np.diff(np.concatenate([drifts, [0]])) == -1)
+    described = coach.describe()
+    hold, cooldown = described["hold_steps"], described["cooldown_steps"]
+    assert cooldown > 0 and described["drift_holds"] == len(starts) > 5
+    # one style all episode: every drift lasts H steps, every pause C steps (the last may be cut)
+    assert set((ends - starts + 1)[:-1]) == {hold} and set(starts[1:] - ends[:-1] - 1) == {
+        cooldown}
+    # The aim and speed noise of a seed does not depend on the hold: the same steers.
+    noisy = [a["steer"] for a in _actions(Coach(drift=True, noise_level=1.0), seed=5)]
+    held = [a["steer"] for a in _actions(Coach(drift=True, noise_level=1.0, drift_hold=30), 5)]
+    assert noisy == held
+
+
+def test_drift_hold_is_refused_without_drift_or_below_zero():
+    with pytest.raises(ValueError, match="drift_hold"):
+        Coach(drift=False, drift_hold=10)
+    with pytest.raises(ValueError, match="drift_hold"):
+        Coach(drift=True, drift_hold=-1)

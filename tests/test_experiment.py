@@ -16,6 +16,7 @@ from jaxkart import collect, experiment, training
 ROOT = Path(__file__).parent.parent
 EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_dagger.py",
                "configs/lighthouse/dt_online.py", "configs/lighthouse/dt_explore.py",
+               "configs/lighthouse/nodrift_explore.py", "configs/lighthouse/drift_hold.py",
                "configs/lighthouse/paper.py"]
 
 
@@ -68,6 +69,26 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
         assert executed.data.action_labels == "executed"
         assert expert.data.action_labels == "expert"
         assert executed.data.store == expert.data.store  # the same episodes, other labels
+    # The no-drift lane: its own model of the last round drives, the no-drift coach labels, the
+    # no-drift data and the lane's rounds so far train the next one from the last.
+    # Its behaviour-cloning control: the same, on its own rollouts, without return inputs.
+    for model, lane, returns in (("nodrift_x", "ndx", True), ("nodrift_bc_x", "ndb", False)):
+        for n in (1, 2, 3):
+            rollout = collect.expand_schedule(
+                load_config(stages[f"collect_{lane}_r{n}"]["config"]))
+            previous = stages[f"{model}{n - 1}"]["workdir"]
+            assert {s.learner for s in rollout} == {f"dt:{previous}"}
+            assert all(s.drift is False and s.steer_noise > 0 and s.beta == 0.0 for s in rollout)
+            config = load_config(stages[f"{model}{n}"]["config"])
+            assert config.init_from == previous and config.data.action_labels == "expert"
+            assert config.data.store.split(",") == (
+                ["data/lighthouse_nodrift"]
+                + [f"data/closed_loop/{lane}_r{r}" for r in range(1, n + 1)])
+            assert config.model.predict == ("steer",) and config.data.episode_filter == "nodrift"
+            assert config.model.condition_on_return is returns
+        first = load_config(stages[f"{model}0"]["config"])
+        assert first.init_encoder_from == "results/lighthouse/model"
+        assert first.model.frozen_encoder and first.model.condition_on_return is returns
 
 
 def test_cli_lists_dry_runs_and_refuses_unknown_stages():

@@ -6,12 +6,14 @@ config file (configs/lighthouse/stages.py lists them):
     python -m jaxkart.experiment configs/lighthouse/closed_loop.py planner_r1 eval_planner_r1
 
 Round 0 is the offline recipe (the coach's data). Then DAgger rounds for the image planner and
-Online-DT rounds for the DriftModel. The two lanes can also run side by side on two cores:
-planner_dagger.py and dt_online.py.
+Online-DT rounds for the DriftModel and the NoDriftModel. The lanes can also run side by side
+on two cores: planner_dagger.py, dt_online.py, dt_explore.py and nodrift_explore.py.
 """
 
 from configs.lighthouse import stages as s
 
 
 def stages():
-    return s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane() + [s.report()]
+    return (s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane()
+            + s.nodrift_explore_lane() + s.nodrift_explore_lane(bc=True) + s.hold_lane()
+            + [s.report()])

@@ -17,7 +17,12 @@ EXPLORE_NOISE) and a start perturbation; twice as many episodes as "dtN".
 exploring lane's last, drift_x3_steer) drives alone at the same targets, its steer scaled by a
 factor drawn per episode from U(STEER_SCALE_MIN, 1) (actors.ExplorationActor): whole laps of
 softer steering, each with its true return.
-Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 + 1000 N + i;
+"ndxN": round N of the no-drift exploring lane: the NoDriftModel of round N-1 of that lane
+(dt.nodrift_workdir) drives alone at the exploring targets with the same correlated steering
+noise, the no-drift coach labelling every step. "ndbN": the same for its behaviour-cloning
+control (dt.nodrift_workdir(n, bc=True)).
+Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
++ 1000 N + i;
 evaluations: 1234 + r).
 """
 
@@ -45,6 +50,10 @@ def get_config(arg="planner1"):
         return config
     lanes = {  # prefix: (store, seed base, the learner of round n - 1, targets, episodes, extra)
         "dt": ("dt_r", 40_000, dt.workdir, DT_TARGETS, EPISODES, {}),
+        "ndx": ("ndx_r", 90_000, dt.nodrift_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
+                dict(steer_noise=EXPLORE_NOISE, drift=False)),
+        "ndb": ("ndb_r", 95_000, lambda r: dt.nodrift_workdir(r, bc=True), EXPLORE_TARGETS,
+                EXPLORE_EPISODES, dict(steer_noise=EXPLORE_NOISE, drift=False)),
         "dtx": ("dtx_r", 50_000, dt.explore_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
                 dict(steer_noise=EXPLORE_NOISE)),
         "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
@@ -56,8 +65,8 @@ def get_config(arg="planner1"):
         store, seeds, learner, targets, episodes, extra = lanes[prefix]
         config.store = f"{paths.DAGGER_DATA}/{store}{n}"
         config.base_seed = seeds + 1000 * n
-        config.schedule = [dict(controller="learner", learner=f"dt:{learner(n - 1)}", beta=0.0,
-                                drift=True, target_returns=list(targets), perturb_max_steps=15,
-                                round=n, episodes=episodes, **extra)]
+        config.schedule = [dict(dict(controller="learner", learner=f"dt:{learner(n - 1)}",
+                                     beta=0.0, drift=True, target_returns=list(targets),
+                                     perturb_max_steps=15, round=n, episodes=episodes), **extra)]
         return config
-    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN or dtsN")
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, ndxN or ndbN")

@@ -25,6 +25,18 @@ sooner than the data's median there it covered them; data.advantage_horizon).
 exploring lane's round 3) on the coach's data and the lane's episodes (dagger_collect.py:dtsN,
 the DT's own steer scaled per episode), the executed actions as targets, the best tenth by
 return counting three times.
+"nodrift_xN": the no-drift exploring lane's round N (N=0: the NoDriftModel's recipe, the
+encoder the shipped DT's, which is the round-0 planner's, frozen): 800 more steps from round
+N-1 on the no-drift coach's data and the lane's explored episodes (dagger_collect.py:ndxN),
+the no-drift coach's steer as the target, the best tenth by return counting three times (the
+exploring lane's recipe for the steer-only model).
+"nodrift_bc_xN": its behaviour-cloning control: the same network, data recipe and rounds (its
+own rollouts, dagger_collect.py:ndbN) with every return-to-go input zero
+(model.condition_on_return=False), so that the two lanes say what return conditioning adds.
+"drift_hold": the shipped DriftModel trained 1500 more steps on the drift coach's episodes with
+drift-hold exploration (configs/collect_drift_hold.py: its drifts held long enough to earn the
+game's skid bonus), their true returns-to-go and executed actions, the best tenth by return
+counting three times: return conditioning to pick the held drifts that pay.
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
 return (self-imitation of the fastest laps, returns-to-go kept).
 """
@@ -52,6 +64,16 @@ def explore_workdir(round_: int, labels: str = "expert_steer") -> str:
     return f"{paths.CLOSED}/drift_x{round_}" + ("" if labels == "executed" else "_steer")
 
 
+SHIPPED = "results/lighthouse/model"  # the shipped DT (its encoder: the round-0 planner's)
+HOLD_WORKDIR = f"{paths.CLOSED}/drift_hold"
+
+
+def nodrift_workdir(round_: int, bc: bool = False) -> str:
+    """The no-drift exploring lane's model of a round (0: its offline NoDriftModel); bc: its
+    behaviour-cloning control's."""
+    return f"{paths.CLOSED}/nodrift{'_bc' if bc else ''}_x{round_}"
+
+
 SOFT_FROM = 3  # the soft-steering lane starts from the exploring lane's model of this round
 
 
@@ -62,9 +84,10 @@ def soft_workdir(round_: int) -> str:
     return f"{paths.CLOSED}/drift_s{round_}"
 
 
-def _stores(lane: str, n: int) -> str:
-    """The coach's data and a closed-loop lane's episodes of rounds 1..n (data/closed_loop)."""
-    return ",".join([paths.PAPER, paths.NODRIFT]
+def _stores(lane: str, n: int, coach: list[str] | None = None) -> str:
+    """The coach's data (default: both sets) and a closed-loop lane's episodes of rounds 1..n
+    (data/closed_loop)."""
+    return ",".join((coach or [paths.PAPER, paths.NODRIFT])
                     + [f"{paths.DAGGER_DATA}/{lane}_r{r}" for r in range(1, n + 1)])
 
 
@@ -72,6 +95,17 @@ def get_config(arg="drift_k60"):
     if arg == "nodrift":
         return paths.set_fields(nodrift.get_config(), data__store=paths.NODRIFT,
                                 init_encoder_from=planner.workdir(0), **DT)
+    if arg.startswith(("nodrift_x", "nodrift_bc_x")):
+        bc = arg.startswith("nodrift_bc_x")
+        n = int(arg.rpartition("_x")[2])
+        config = paths.set_fields(nodrift.get_config(), model__condition_on_return=not bc, **DT)
+        if n == 0:
+            return paths.set_fields(config, data__store=paths.NODRIFT,
+                                    init_encoder_from=SHIPPED)
+        return paths.set_fields(config, data__store=_stores("ndb" if bc else "ndx", n,
+                                                            [paths.NODRIFT]),
+                                init_from=nodrift_workdir(n - 1, bc), data__action_labels="expert",
+                                data__upweight_fraction=0.1, data__upweight=3)
     config = paths.set_fields(drift.get_config(), data__store=f"{paths.PAPER},{paths.NODRIFT}",
                               **dict(DT, model__context_length=60))
     if arg == "drift_k60":
@@ -94,6 +128,9 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dtx", n),
                                 init_from=explore_workdir(n), data__action_labels="executed",
                                 data__advantage_horizon=80.0, data__advantage_beta=2.0)
+    if arg == "drift_hold":
+        return paths.set_fields(config, data__store=paths.HOLD, init_from=SHIPPED,
+                                train__steps=1500, data__upweight_fraction=0.1, data__upweight=3)
     if arg == "drift_top25":
         return paths.set_fields(config, init_from=explore_workdir(0), data__top_fraction=0.25)
     if arg.startswith("drift_r"):
@@ -104,4 +141,4 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dt", n),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
-                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25")
+                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25, drift_hold, nodrift_xN, nodrift_bc_xN")

@@ -54,10 +54,59 @@ def explore_rows(n: int) -> list[str]:
                   for r in range(1, n + 1)]
 
 
+NODRIFT_ROUNDS = 3
+HOLD_TARGET = 300.0  # the drift-hold DriftModel's target: above the best return of its data
+
+
+def hold_rows() -> list[str]:
+    return [f"DriftModel_hold=dt:{dt.HOLD_WORKDIR}#target={HOLD_TARGET:g}"]
+
+
+def hold_lane():
+    """The drift coach with drift-hold exploration (configs/collect_drift_hold.py: held drifts
+    earn the game's skid bonus, which the coach's own never do), and the shipped DriftModel
+    trained on with its true returns (dt.py:drift_hold)."""
+    return [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
+            dict(name="drift_hold", run="train", config="configs/lighthouse/dt.py:drift_hold",
+                 workdir=dt.HOLD_WORKDIR),
+            evaluation("eval_hold", hold_rows())]
+
+
+
+def nodrift_rows(n: int, bc: bool = False) -> list[str]:
+    """The no-drift exploring lane's rows, round 0 (the offline NoDriftModel) to n (bc: its
+    behaviour-cloning control's, NoDriftBC_r<N>...)."""
+    family = "NoDriftBC" if bc else "NoDriftModel"
+    return [f"{family}_r{r}" + ("_explore" if r else "")
+            + f"=dt:{dt.nodrift_workdir(r, bc)}#target={DT_TARGET:g}" for r in range(n + 1)]
+
+
+def nodrift_explore_lane(bc: bool = False):
+    """The exploring lane's recipe for the NoDriftModel (steer only, the no-drift coach's
+    data): it drives with correlated steering noise at the exploring targets, the no-drift coach
+    labels every step, training continues on the coach's steer (dagger_collect.py:ndxN,
+    dt.py:nodrift_xN). Its encoder is the shipped DT's (the round-0 planner's), frozen. Its data:
+    collect_nodrift (base()). bc: its behaviour-cloning control (no return inputs), the same
+    recipe and rounds on its own rollouts."""
+    model, lane = ("nodrift_bc_x", "ndb") if bc else ("nodrift_x", "ndx")
+    out = [dict(name=f"{model}0", run="train", config=f"configs/lighthouse/dt.py:{model}0",
+                workdir=dt.nodrift_workdir(0, bc)),
+           evaluation(f"eval_{lane}_r0", nodrift_rows(0, bc))]
+    for n in range(1, NODRIFT_ROUNDS + 1):
+        out += [dict(name=f"collect_{lane}_r{n}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}"),
+                dict(name=f"{model}{n}", run="train",
+                     config=f"configs/lighthouse/dt.py:{model}{n}",
+                     workdir=dt.nodrift_workdir(n, bc)),
+                evaluation(f"eval_{lane}_r{n}", nodrift_rows(n, bc))]
+    return out
+
+
 def report():
     """Every row of the lanes in one table (plays nothing new once the lanes are done)."""
     return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS)
-                      + explore_rows(EXPLORE_ROUNDS))
+                      + explore_rows(EXPLORE_ROUNDS) + nodrift_rows(NODRIFT_ROUNDS)
+                      + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows())
 
 
 def planner_lane():
