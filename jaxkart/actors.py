@@ -91,7 +91,7 @@ class PolicyActor(Actor):
         self._own = None
 
     def reset(self, seed, target_return=None):
-        self.policy.reset(target_return=target_return)
+        self.policy.reset(target_return=target_return, seed=seed)
 
     def act(self, obs, info):
         self._own = self.policy.act(obs)

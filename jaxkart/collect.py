@@ -47,6 +47,7 @@ class EpisodeSpec:
     steer_noise: float = 0.0  # exploration: the learner's correlated steer noise, max sigma
     steer_scale_min: float = 1.0  # exploration: the learner's steer times U(this, 1) per episode
     drift_hold: int = 0  # coach only: exploration, its drifts held U{1..this} steps (0: none)
+    drift_sample: bool = False  # dt learner: drift with its predicted probability (seeded)
 
 
 CONTROLLERS = ("coach", "ai", "learner")
@@ -64,7 +65,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     target_per_metre=[...]: each times the race's length, read from the game),
     perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
-    episode), episodes=N). Every step of a learner episode stores the coach's
+    episode; drift_sample=True: a DT drifts with its predicted probability, the Online DT's
+    stochastic rollouts), episodes=N). Every step of a learner episode stores the coach's
     action as a label ("expert_actions") and whether the coach acted ("expert_acted").
     """
     specs, length = [], None
@@ -93,7 +95,10 @@ def expand_schedule(config) -> list[EpisodeSpec]:
                          perturb_max_steps=int(group.get("perturb_max_steps", 0)),
                          round=int(group.get("round", 0)),
                          steer_noise=float(group.get("steer_noise", 0.0)),
-                         steer_scale_min=float(group.get("steer_scale_min", 1.0)))
+                         steer_scale_min=float(group.get("steer_scale_min", 1.0)),
+                         drift_sample=bool(group.get("drift_sample", False)))
+            if extra["drift_sample"] and kind != "dt":
+                raise ValueError(f"drift_sample applies to dt: learners, not {learner!r}")
             if extra["steer_noise"] < 0:
                 raise ValueError(f"steer_noise must be >= 0, not {extra['steer_noise']}")
             if not 0.0 < extra["steer_scale_min"] <= 1.0:
@@ -124,7 +129,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
-                            "steer_noise", "steer_scale_min", "drift_hold")}
+                            "steer_noise", "steer_scale_min", "drift_hold", "drift_sample")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -173,17 +178,17 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
         return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level,
                                  drift_hold=spec.drift_hold)
     coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
-    learner = _learner(spec.learner)
+    learner = _learner(spec.learner, spec.drift_sample)
     if spec.steer_noise > 0 or spec.steer_scale_min < 1:
         learner = actors.ExplorationActor(learner, spec.steer_noise,
                                           min_scale=spec.steer_scale_min)
     return actors.MixtureActor(coach, learner, beta=spec.beta)
 
 
-def _learner(learner: str):
+def _learner(learner: str, drift_sample: bool = False):
     """The actor of "dt:<workdir>" or "planner:<workdir>", loaded once per worker process."""
     cache = _WORKER.setdefault("learners", {})
-    if learner not in cache:
+    if (learner, drift_sample) not in cache:
         from jaxkart import actors, checkpoints, workers
 
         kind, _, workdir = learner.partition(":")
@@ -198,14 +203,18 @@ def _learner(learner: str):
             from jaxkart import policy
 
             pol = policy.make_policy_fn(config, variables, target_return=0.0,
-                                        max_steps=int(_WORKER["settings"]["max_steps"]))
-            cache[learner] = actors.PolicyActor(pol, {"workdir": workdir, "step": step})
+                                        max_steps=int(_WORKER["settings"]["max_steps"]),
+                                        drift_sample=drift_sample)
+            described = {"workdir": workdir, "step": step}
+            if drift_sample:
+                described["drift_sample"] = True
+            cache[learner, drift_sample] = actors.PolicyActor(pol, described)
         else:
             from jaxkart import planner
 
-            cache[learner] = actors.PlannerActor(planner.make_planner_fn(config, variables),
-                                                 {"workdir": workdir, "step": step})
-    return cache[learner]
+            cache[learner, drift_sample] = actors.PlannerActor(
+                planner.make_planner_fn(config, variables), {"workdir": workdir, "step": step})
+    return cache[learner, drift_sample]
 
 
 def episode_meta(actor, result, spec: EpisodeSpec, settings: dict) -> dict:

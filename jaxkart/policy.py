@@ -139,13 +139,16 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
     return _pack(action, outputs), state
 
 
-def _init_context(pol, config, variables, target_return, max_steps, drift_threshold) -> None:
+def _init_context(pol, config, variables, target_return, max_steps, drift_threshold,
+                  drift_sample: bool = False) -> None:
     """What Policy and NaivePolicy share: model config, variables, target, max_steps, window,
-    the drift threshold."""
+    the drift threshold and whether drift is sampled."""
     pol.model_config = _model_config(config)
     pol.variables = variables
     pol.target_return = float(target_return)
     pol.drift_threshold = float(drift_threshold)
+    pol.drift_sample = bool(drift_sample)
+    pol.drift_rng = np.random.default_rng(0)
     pol.max_steps = int(max_steps or pol.model_config.max_timestep)
     k = int(pol.model_config.context_length)
     pol.window = None if k >= pol.max_steps else k
@@ -159,8 +162,9 @@ class Policy:
     """
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
-                 drift_threshold: float = 0.0):
-        _init_context(self, config, variables, target_return, max_steps, drift_threshold)
+                 drift_threshold: float = 0.0, drift_sample: bool = False):
+        _init_context(self, config, variables, target_return, max_steps, drift_threshold,
+                      drift_sample)
         k = int(self.model_config.context_length)
         self.mode = "kv_cache" if self.window is None else "window"
         if self.window is not None and self.window > 256:
@@ -169,20 +173,23 @@ class Policy:
                           "kv cache", stacklevel=3)
         self.num_traces = 0
 
-        def step_fn(variables, state, image, velocity, rotation, returns_to_go, step):
+        def step_fn(variables, state, image, velocity, rotation, returns_to_go, step,
+                    drift_threshold):
             self.num_traces += 1  # runs only while tracing
             return policy_step(self.model_config, variables, state, image, velocity, rotation,
                                returns_to_go, step, window=self.window,
-                               drift_threshold=self.drift_threshold)
+                               drift_threshold=drift_threshold)
 
         # The context is donated: the cache is updated in place, not copied every step.
         self._step = jax.jit(step_fn, donate_argnums=(1,))
         self.reset()
 
-    def reset(self, target_return: float | None = None) -> None:
-        """Starts a new episode; `target_return` (default: the policy's) is rtg_0."""
+    def reset(self, target_return: float | None = None, seed: int | None = None) -> None:
+        """Starts a new episode; `target_return` (default: the policy's) is rtg_0; `seed`
+        seeds the sampled drift (drift_sample; the same seed, the same draws)."""
         if target_return is not None:
             self.target_return = float(target_return)
+        _reset_drift_rng(self, seed)
         self.returns_to_go = self.target_return
         self.t = 0
         self.last_outputs = None
@@ -196,7 +203,7 @@ class Policy:
         packed, self._state = self._step(
             self.variables, self._state, np.asarray(obs["image"], np.uint8),
             np.asarray(obs["velocity"], np.float32), np.asarray(obs["rotation"], np.float32),
-            np.float32(self.returns_to_go), np.int32(self.t))
+            np.float32(self.returns_to_go), np.int32(self.t), _drift_threshold(self))
         packed = np.asarray(packed)
         self.last_outputs = dict(zip(("steer", "acceleration", "drift_logit", "brake_logit"),
                                      packed[4:].tolist(), strict=True))
@@ -220,17 +227,33 @@ class Policy:
         self._state["prev_action"] = jnp.asarray(executed)
 
 
+def _reset_drift_rng(pol, seed: int | None) -> None:
+    pol.drift_rng = np.random.default_rng([0 if seed is None else int(seed), 0xD51F7])
+
+
+def _drift_threshold(pol) -> np.float32:
+    """This step's drift threshold: the fixed one, or with drift_sample the fixed one plus the
+    logit of u ~ U(0, 1) (drift with probability sigmoid(logit - threshold))."""
+    if not pol.drift_sample:
+        return np.float32(pol.drift_threshold)
+    u = float(pol.drift_rng.uniform())
+    return np.float32(pol.drift_threshold + (np.log(u) - np.log1p(-u) if u > 0 else -np.inf))
+
+
 def make_policy_fn(config, variables, *, target_return: float,
-                   max_steps: int | None = None, drift_threshold: float = 0.0) -> Policy:
+                   max_steps: int | None = None, drift_threshold: float = 0.0,
+                   drift_sample: bool = False) -> Policy:
     """A `Policy` for `variables` {"params", "batch_stats"} of `config` (full or model config).
 
     max_steps: the longest episode (default config.model.max_timestep); it sizes the kv cache and
     decides the mode: whole-episode cache if context_length >= max_steps, else a K window.
     With a frozen encoder, variables must hold the encoder too (params/batch_stats "encoder").
     drift_threshold: drift when the drift logit exceeds it (0: the trained classifier's 1/2).
+    drift_sample: drift with the predicted probability instead (each step a draw from a
+    generator seeded by `reset(seed=...)`, so an episode replays exactly).
     """
     return Policy(config, variables, target_return=target_return, max_steps=max_steps,
-                  drift_threshold=drift_threshold)
+                  drift_threshold=drift_threshold, drift_sample=drift_sample)
 
 
 def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,
@@ -267,9 +290,10 @@ class NaivePolicy:
         self._forward = jax.jit(functools.partial(model.apply, train=False))
         self.reset()
 
-    def reset(self, target_return: float | None = None) -> None:
+    def reset(self, target_return: float | None = None, seed: int | None = None) -> None:
         if target_return is not None:
             self.target_return = float(target_return)
+        _reset_drift_rng(self, seed)
         self.returns_to_go = self.target_return
         self.history = {k: [] for k in ("images", "velocity", "rotation", "actions",
                                         "returns_to_go")}
@@ -292,7 +316,7 @@ class NaivePolicy:
         outputs = self._forward(self.variables, batch)
         outputs = {name: value[:, n - 1] for name, value in outputs.items()}
         action = np.asarray(outputs_to_action(outputs, self.model_config,
-                                              self.drift_threshold))[0]
+                                              _drift_threshold(self)))[0]
         h["actions"][-1] = action
         self.t += 1
         return _action_dict(action)

@@ -402,8 +402,10 @@ def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: M
                        progress: bool = False) -> dict[str, np.ndarray] | str:
     """Eval-mode encoder embeddings float32 [T, D] of every frame of `episodes`.
 
-    Returns {EpisodeRef.key: array}, or with cache_dir the directory of `<key>.npy` files
-    (reused when they were made by the same encoder).
+    Returns {EpisodeRef.key: array}, or with cache_dir the directory of `<key>.npy` files,
+    reused when they were made by the same encoder from the same episode: `<key>.meta` holds
+    the sha1 of the episode's meta.json (seed, steps, settings, return), so an episode
+    collected again under the same name is encoded again.
     """
     from jaxkart import episode_store
 
@@ -417,13 +419,14 @@ def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: M
         info_file = cache / "encoder.json"
         info = json.loads(info_file.read_text()) if info_file.exists() else {}
         if info.get("fingerprint") != fingerprint:
-            for old in cache.glob("*.npy"):
+            for old in [*cache.glob("*.npy"), *cache.glob("*.meta")]:
                 old.unlink()
             info_file.write_text(json.dumps({"fingerprint": fingerprint}))
     table = {}
     episodes = list(episodes)
     for ref in _progress(episodes, progress, "embedding frames"):
-        if cache_dir is not None and (Path(cache_dir) / f"{ref.key}.npy").exists():
+        source = hashlib.sha1((ref.path / "meta.json").read_bytes()).hexdigest()
+        if cache_dir is not None and _cached(Path(cache_dir), ref, source):
             continue
         images = episode_store.Episode.open(ref.path).images
         out = np.empty((len(images), model_config.image_embed_dim), np.float32)
@@ -436,7 +439,16 @@ def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: M
             table[ref.key] = out
         else:
             fileio.save_npy(Path(cache_dir) / f"{ref.key}.npy", out)
+            fileio.write_text(Path(cache_dir) / f"{ref.key}.meta", source)
     return table if cache_dir is None else str(cache_dir)
+
+
+def _cached(cache: Path, ref: input_pipeline.EpisodeRef, source: str) -> bool:
+    """Whether the cache holds `ref`'s embeddings, made from the episode it is now."""
+    array, meta = cache / f"{ref.key}.npy", cache / f"{ref.key}.meta"
+    if not (array.exists() and meta.exists()) or meta.read_text().strip() != source:
+        return False
+    return np.load(array, mmap_mode="r", allow_pickle=False).shape[0] == ref.steps
 
 
 def _progress(items, enabled: bool, desc: str):

@@ -234,7 +234,9 @@ def test_schedule_learner_groups_and_their_record():
                        (dict(controller="learner", learner="planner:x", steer_noise=-1,
                              episodes=1), "steer_noise"),
                        (dict(controller="learner", learner="planner:x", steer_scale_min=0,
-                             episodes=1), "steer_scale_min")):
+                             episodes=1), "steer_scale_min"),
+                       (dict(controller="learner", learner="planner:x", drift_sample=True,
+                             episodes=1), "drift_sample")):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match=match):
             collect.expand_schedule(Config)
@@ -295,7 +297,8 @@ def _collect(tmp_path, store, schedule, max_steps=80, workers=1, base_seed=0):
 def test_closed_loop_collection_with_a_dt_learner(tmp_path, dt_workdir):
     store = tmp_path / "dagger"
     schedule = (f"[dict(controller='learner', learner='dt:{dt_workdir}', beta=0.5, "
-                "target_returns=[300.0], perturb_max_steps=5, round=1, episodes=2)]")
+                "target_returns=[300.0], perturb_max_steps=5, round=1, drift_sample=True, "
+                "episodes=2)]")
     proc = _collect(tmp_path, store, schedule)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = episode_store.validate_store(store)
@@ -305,6 +308,7 @@ def test_closed_loop_collection_with_a_dt_learner(tmp_path, dt_workdir):
         assert meta["controller"] == "mixture" and meta["beta"] == 0.5 and meta["round"] == 1
         assert meta["learner"] == f"dt:{dt_workdir}" and meta["target_return"] == 300.0
         assert meta["learner_checkpoint"]["step"] == 1
+        assert meta["learner_checkpoint"]["drift_sample"] is True  # its drift drawn, seeded
         acted = np.asarray(episode.array("expert_acted")).astype(bool)
         expert = np.asarray(episode.array("expert_actions"))
         executed = np.asarray(episode.actions)

@@ -150,7 +150,12 @@ def test_parse_controllers():
     assert (per.name, per.target_per_metre, per.target_return) == (
         "dt:full#target_per_metre=0.33", 0.33, None)
     assert per.describe()["target_per_metre"] == 0.33
-    for bad, message in (("dt:runs/full#target=300#target_per_metre=0.3", "not both"),
+    # Sampled drift: its own name and identity; a plain spec does not name it.
+    sampled = parse_controller("dt:runs/full#target=300#drift_sample=1")
+    assert sampled.name == "dt:full#target=300#drift_sample=1" and sampled.drift_sample
+    assert sampled.describe()["drift_sample"] is True and "drift_sample" not in own.describe()
+    assert not parse_controller("dt:runs/full#drift_sample=0").drift_sample
+    for bad, message in (("dt:runs/full#drift_sample=2", "drift_sample is 1"),("dt:runs/full#target=300#target_per_metre=0.3", "not both"),
                          ("dt:runs/full#target=abc", "target=<a number>"),
                          ("dt:runs/full#speed=3", "target=<a number>"),
                          ("dt:runs/full#target=3#target=4", "each once"),

@@ -186,6 +186,27 @@ def test_drift_threshold_moves_the_executed_drift(kv_setup):
             np.testing.assert_array_equal(actions[:, 2], expected)
 
 
+def test_sampled_drift_follows_the_predicted_probability_and_the_seed(kv_setup):
+    """drift_sample: drift iff logit > logit(u_t), u_t the episode's seeded draws; one trace."""
+    config, variables, _ = kv_setup
+    observations = random_observations(config.model, 30, seed=7)
+    pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40,
+                                drift_sample=True)
+
+    def episode(seed):
+        pol.reset(target_return=40.0, seed=seed)
+        return run_episode(pol, observations)
+
+    first, again, other = episode(3), episode(3), episode(4)
+    np.testing.assert_array_equal(first["actions"], again["actions"])  # a seed replays
+    assert not np.array_equal(first["actions"][:, 2], other["actions"][:, 2])
+    u = np.random.default_rng([3, 0xD51F7]).uniform(size=len(observations))
+    expected = first["outputs"]["drift_logit"] > np.log(u) - np.log1p(-u)
+    np.testing.assert_array_equal(first["actions"][:, 2], expected)
+    assert 0 < first["actions"][:, 2].sum() < len(observations)
+    assert pol.num_traces == 1  # the threshold is an input, not a constant of the trace
+
+
 def test_compiles_once_across_episodes(kv_setup):
     config, variables, _ = kv_setup
     pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -260,6 +261,30 @@ def test_frozen_encoder_trains_on_cached_embeddings(store, tmp_path):
     stamp = {p: p.stat().st_mtime_ns for p in subdir.iterdir()}
     training.train_and_evaluate(config, tmp_path / "shared_b")
     assert {p: p.stat().st_mtime_ns for p in subdir.iterdir()} == stamp
+
+
+def test_embedding_cache_encodes_an_episode_collected_again_under_its_name(tmp_path):
+    store = write_synthetic_store(tmp_path / "store", num_episodes=2, min_steps=20,
+                                  max_steps=20, image_shape=IMAGES)
+    config = tiny_config(store)
+    encoder = models.init_autoencoder_variables(config.model, jax.random.PRNGKey(1))
+    encoder = {c: encoder[c]["encoder"] for c in ("params", "batch_stats")}
+    cache = tmp_path / "cache"
+    refs = input_pipeline.list_episodes(store)
+    training.compute_embeddings(refs, encoder, config.model, cache_dir=str(cache))
+    before = {r.key: np.load(cache / f"{r.key}.npy") for r in refs}
+    stamp = {p: p.stat().st_mtime_ns for p in cache.iterdir()}
+    training.compute_embeddings(refs, encoder, config.model, cache_dir=str(cache))
+    assert {p: p.stat().st_mtime_ns for p in cache.iterdir()} == stamp  # reused as it was
+    # The store is collected again: the same names, other (and longer) episodes.
+    shutil.rmtree(store)
+    write_synthetic_store(store, num_episodes=2, min_steps=30, max_steps=30, seed=5,
+                          image_shape=IMAGES)
+    refs = input_pipeline.list_episodes(store)
+    training.compute_embeddings(refs, encoder, config.model, cache_dir=str(cache))
+    for ref in refs:
+        after = np.load(cache / f"{ref.key}.npy")
+        assert after.shape[0] == ref.steps == 30 and before[ref.key].shape[0] == 20
 
 
 def losses_of_a_short_run(store, devices):

@@ -21,8 +21,12 @@ softer steering, each with its true return.
 (dt.nodrift_workdir) drives alone at the exploring targets with the same correlated steering
 noise, the no-drift coach labelling every step. "ndbN": the same for its behaviour-cloning
 control (dt.nodrift_workdir(n, bc=True)).
+"dthN": round N of the drift-hold lane (the Online DT's stochastic rollouts): the DriftModel of
+round N-1 of that lane (round 0: dt.py:drift_hold) drives alone at targets up to the best
+return of the drift-hold data, its drift drawn with its predicted probability (drift_sample),
+from a start perturbation; its episodes keep their true returns.
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
-+ 1000 N + i;
+/ 110_000 + 1000 N + i;
 evaluations: 1234 + r).
 """
 
@@ -35,6 +39,7 @@ EXPLORE_EPISODES = 60
 EXPLORE_TARGETS = (285.0, 300.0, 315.0)
 EXPLORE_NOISE = 0.4
 STEER_SCALE_MIN = 0.4
+HOLD_TARGETS = (320.0, 340.0, 360.0)  # the drift-hold data's best return: 359.9
 
 
 def get_config(arg="planner1"):
@@ -54,6 +59,8 @@ def get_config(arg="planner1"):
                 dict(steer_noise=EXPLORE_NOISE, drift=False)),
         "ndb": ("ndb_r", 95_000, lambda r: dt.nodrift_workdir(r, bc=True), EXPLORE_TARGETS,
                 EXPLORE_EPISODES, dict(steer_noise=EXPLORE_NOISE, drift=False)),
+        "dth": ("dth_r", 110_000, dt.hold_workdir, HOLD_TARGETS, EXPLORE_EPISODES,
+                dict(drift_sample=True)),
         "dtx": ("dtx_r", 50_000, dt.explore_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
                 dict(steer_noise=EXPLORE_NOISE)),
         "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
@@ -69,4 +76,4 @@ def get_config(arg="planner1"):
                                      beta=0.0, drift=True, target_returns=list(targets),
                                      perturb_max_steps=15, round=n, episodes=episodes), **extra)]
         return config
-    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, ndxN or ndbN")
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, ndxN, ndbN or dthN")

@@ -37,6 +37,13 @@ own rollouts, dagger_collect.py:ndbN) with every return-to-go input zero
 drift-hold exploration (configs/collect_drift_hold.py: its drifts held long enough to earn the
 game's skid bonus), their true returns-to-go and executed actions, the best tenth by return
 counting three times: return conditioning to pick the held drifts that pay.
+"drift_hold_hidden": the same with the drift flag left out of the action inputs
+(model.hidden_action_inputs): a DT that sees its own drift flag copies it and never lets go of
+a drift (measured), so this one must tell a drift from the frames and velocities.
+"drift_holdN": the drift-hold lane's round N (the Online DT's way): 800 more steps from round
+N-1 on the drift-hold data and the lane's own stochastic rollouts of rounds 1..N
+(dagger_collect.py:dthN), their executed actions and true returns-to-go, the best tenth by
+return counting three times.
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
 return (self-imitation of the fastest laps, returns-to-go kept).
 """
@@ -66,6 +73,11 @@ def explore_workdir(round_: int, labels: str = "expert_steer") -> str:
 
 SHIPPED = "results/lighthouse/model"  # the shipped DT (its encoder: the round-0 planner's)
 HOLD_WORKDIR = f"{paths.CLOSED}/drift_hold"
+
+
+def hold_workdir(round_: int) -> str:
+    """The drift-hold lane's DriftModel of a round (0: drift_hold, from the coach's data)."""
+    return HOLD_WORKDIR if round_ == 0 else f"{HOLD_WORKDIR}_r{round_}"
 
 
 def nodrift_workdir(round_: int, bc: bool = False) -> str:
@@ -128,9 +140,18 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dtx", n),
                                 init_from=explore_workdir(n), data__action_labels="executed",
                                 data__advantage_horizon=80.0, data__advantage_beta=2.0)
-    if arg == "drift_hold":
-        return paths.set_fields(config, data__store=paths.HOLD, init_from=SHIPPED,
-                                train__steps=1500, data__upweight_fraction=0.1, data__upweight=3)
+    if arg in ("drift_hold", "drift_hold_hidden"):
+        config = paths.set_fields(config, data__store=paths.HOLD, init_from=SHIPPED,
+                                  train__steps=1500, data__upweight_fraction=0.1,
+                                  data__upweight=3)
+        if arg == "drift_hold_hidden":
+            config.model.hidden_action_inputs = ("drift",)
+        return config
+    if arg.startswith("drift_hold") and arg[len("drift_hold"):].isdigit():
+        n = int(arg[len("drift_hold"):])
+        return paths.set_fields(config, data__store=_stores("dth", n, [paths.HOLD]),
+                                init_from=hold_workdir(n - 1), data__upweight_fraction=0.1,
+                                data__upweight=3)
     if arg == "drift_top25":
         return paths.set_fields(config, init_from=explore_workdir(0), data__top_fraction=0.25)
     if arg.startswith("drift_r"):
@@ -141,4 +162,4 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dt", n),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
-                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25, drift_hold, nodrift_xN, nodrift_bc_xN")
+                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25, drift_hold[_hidden|N], nodrift_xN, nodrift_bc_xN")

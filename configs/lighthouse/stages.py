@@ -55,21 +55,33 @@ def explore_rows(n: int) -> list[str]:
 
 
 NODRIFT_ROUNDS = 3
-HOLD_TARGET = 300.0  # the drift-hold DriftModel's target: above the best return of its data
+HOLD_TARGET = 360.0  # the drift-hold DriftModels' target: the best return of their data
+HOLD_ROUNDS = 2
 
 
-def hold_rows() -> list[str]:
-    return [f"DriftModel_hold=dt:{dt.HOLD_WORKDIR}#target={HOLD_TARGET:g}"]
+def hold_rows(n: int) -> list[str]:
+    """The drift-hold lane's rows, round 0 to n; their drift sampled (#drift_sample=1)."""
+    return [f"DriftModel_r{r}_hold=dt:{dt.hold_workdir(r)}#target={HOLD_TARGET:g}#drift_sample=1"
+            for r in range(n + 1)]
 
 
 def hold_lane():
     """The drift coach with drift-hold exploration (configs/collect_drift_hold.py: held drifts
-    earn the game's skid bonus, which the coach's own never do), and the shipped DriftModel
-    trained on with its true returns (dt.py:drift_hold)."""
-    return [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
-            dict(name="drift_hold", run="train", config="configs/lighthouse/dt.py:drift_hold",
-                 workdir=dt.HOLD_WORKDIR),
-            evaluation("eval_hold", hold_rows())]
+    earn the game's skid bonus, which the coach's own never do), the shipped DriftModel trained
+    on with its true returns (dt.py:drift_hold), then the Online DT's rounds: it drives with
+    its drift sampled, its episodes join the data, training continues."""
+    out = [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
+           dict(name="drift_hold", run="train", config="configs/lighthouse/dt.py:drift_hold",
+                workdir=dt.hold_workdir(0)),
+           evaluation("eval_hold_r0", hold_rows(0))]
+    for n in range(1, HOLD_ROUNDS + 1):
+        out += [dict(name=f"collect_dth_r{n}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:dth{n}"),
+                dict(name=f"drift_hold{n}", run="train",
+                     config=f"configs/lighthouse/dt.py:drift_hold{n}",
+                     workdir=dt.hold_workdir(n)),
+                evaluation(f"eval_hold_r{n}", hold_rows(n))]
+    return out
 
 
 
@@ -106,7 +118,7 @@ def report():
     """Every row of the lanes in one table (plays nothing new once the lanes are done)."""
     return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS)
                       + explore_rows(EXPLORE_ROUNDS) + nodrift_rows(NODRIFT_ROUNDS)
-                      + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows())
+                      + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows(HOLD_ROUNDS))
 
 
 def planner_lane():

@@ -58,7 +58,8 @@ def make_actor(spec: ControllerSpec, protocol: Protocol):
         pol = policy.make_policy_fn(config, variables,
                                     target_return=spec.effective_target_return(protocol),
                                     max_steps=protocol.max_steps,
-                                    drift_threshold=spec.drift_threshold or 0.0)
+                                    drift_threshold=spec.drift_threshold or 0.0,
+                                    drift_sample=spec.drift_sample)
         return actors.PolicyActor(pol, {"workdir": spec.workdir})
     if spec.kind == "planner":
         from jaxkart import checkpoints, planner  # lazily: only planner workers need JAX
@@ -162,6 +163,8 @@ def run_job(job: EpisodeJob) -> dict:
     if spec.kind == "dt":
         record["target_return"] = target_return
         record["drift_threshold"] = spec.drift_threshold or 0.0
+        if spec.drift_sample:
+            record["drift_sample"] = True
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path

@@ -15,9 +15,11 @@ The unperturbed lap (seed base_seed, no perturbation) of each controller is repo
 
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
 "coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
-Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]" (R:
-that DT's own target return, instead of --target_return; for a sweep, one name per target; L:
-it drifts when its drift logit exceeds L, not 0), and aim-point planners
+Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
+[#drift_sample=1]" (R: that DT's own target return, instead of --target_return; for a sweep,
+one name per target; L: it drifts when its drift logit exceeds L, not 0; drift_sample=1: it
+drifts with its predicted probability, each step a draw seeded by the run's seed), and
+aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
 planners are rendered; the others run without graphics.
@@ -42,13 +44,13 @@ BUILTIN_CONTROLLERS = {
 }
 CONTROLLER_HELP = ("use coach, coach_drift, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
-                   "[#drift_threshold=L] or "
+                   "[#drift_threshold=L][#drift_sample=1] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 # "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
 # many times the track's lap length (times the laps), for a model that drives many tracks.
-DT_OPTIONS = ("target", "target_per_metre", "drift_threshold")
+DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -70,6 +72,7 @@ class ControllerSpec:
     target_return: float | None = None  # dt: its own first return-to-go (None: the protocol's)
     drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
     target_per_metre: float | None = None  # dt: target_return = this * the track's laps' length
+    drift_sample: bool = False  # dt: drift with its predicted probability (seeded draws)
 
     @property
     def render(self) -> bool:
@@ -104,6 +107,8 @@ class ControllerSpec:
             out["drift_threshold"] = self.drift_threshold
         if self.target_per_metre is not None:
             out["target_per_metre"] = self.target_per_metre
+        if self.drift_sample:
+            out["drift_sample"] = True
         return out
 
     def effective_target_return(self, protocol: Protocol) -> float:
@@ -135,9 +140,12 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
             number = None
         if number is None or not np.isfinite(number):
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
-                                  f"target_per_metre=<a number> or drift_threshold=<a number>, "
-                                  f"each once, e.g. "
+                                  f"target_per_metre=<a number>, drift_threshold=<a number> or "
+                                  f"drift_sample=1, each once, e.g. "
                                   f"dt:runs/full#target=300#drift_threshold=-1")
+        if key == "drift_sample" and number not in (0.0, 1.0):
+            raise EvaluationError(f"controller {text!r}: drift_sample is 1 (sample the drift) "
+                                  f"or 0, not {value}")
         values[key] = number
     if prefix != "dt":
         raise EvaluationError(f"controller {text!r}: #{'/#'.join(values)}= is for dt: "
@@ -168,6 +176,7 @@ def parse_controller(text: str) -> ControllerSpec:
     target_return = options.get("target")
     drift_threshold = options.get("drift_threshold")
     target_per_metre = options.get("target_per_metre")
+    drift_sample = bool(options.get("drift_sample", 0.0))
     if target_return is not None and target_per_metre is not None:
         raise EvaluationError(f"controller {text!r}: give #target or #target_per_metre, not both")
     which = "best"
@@ -187,10 +196,13 @@ def parse_controller(text: str) -> ControllerSpec:
         name += f"#target_per_metre={target_per_metre:g}"
     if drift_threshold is not None and not named:
         name += f"#drift_threshold={drift_threshold:g}"
+    if drift_sample and not named:
+        name += "#drift_sample=1"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
-                          drift_threshold=drift_threshold, target_per_metre=target_per_metre)
+                          drift_threshold=drift_threshold, target_per_metre=target_per_metre,
+                          drift_sample=drift_sample)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
