@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from configs.lighthouse import stages as stages_module
 from jaxkart import collect, experiment, training
 
 ROOT = Path(__file__).parent.parent
@@ -73,7 +74,7 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
     # no-drift data and the lane's rounds so far train the next one from the last.
     # Its behaviour-cloning control: the same, on its own rollouts, without return inputs.
     for model, lane, returns in (("nodrift_x", "ndx", True), ("nodrift_bc_x", "ndb", False)):
-        for n in (1, 2, 3):
+        for n in range(1, stages_module.NODRIFT_ROUNDS + 1):
             rollout = collect.expand_schedule(
                 load_config(stages[f"collect_{lane}_r{n}"]["config"]))
             previous = stages[f"{model}{n - 1}"]["workdir"]

@@ -54,7 +54,7 @@ def explore_rows(n: int) -> list[str]:
                   for r in range(1, n + 1)]
 
 
-NODRIFT_ROUNDS = 3
+NODRIFT_ROUNDS = 4
 HOLD_TARGET = 360.0  # the drift-hold DriftModels' target: the best return of their data
 HOLD_ROUNDS = 2
 
