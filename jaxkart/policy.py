@@ -147,8 +147,7 @@ def _init_context(pol, config, variables, target_return, max_steps, drift_thresh
     pol.variables = variables
     pol.target_return = float(target_return)
     pol.drift_threshold = float(drift_threshold)
-    pol.drift_sample = bool(drift_sample)
-    pol.drift_rng = np.random.default_rng(0)
+    pol.drift_sample = bool(drift_sample)  # its generator: reset(seed=...)
     pol.max_steps = int(max_steps or pol.model_config.max_timestep)
     k = int(pol.model_config.context_length)
     pol.window = None if k >= pol.max_steps else k

@@ -425,9 +425,10 @@ def compute_embeddings(episodes: Iterable[input_pipeline.EpisodeRef], encoder: M
     table = {}
     episodes = list(episodes)
     for ref in _progress(episodes, progress, "embedding frames"):
-        source = hashlib.sha1((ref.path / "meta.json").read_bytes()).hexdigest()
-        if cache_dir is not None and _cached(Path(cache_dir), ref, source):
-            continue
+        if cache_dir is not None:
+            source = hashlib.sha1((ref.path / "meta.json").read_bytes()).hexdigest()
+            if _cached(Path(cache_dir), ref, source):
+                continue
         images = episode_store.Episode.open(ref.path).images
         out = np.empty((len(images), model_config.image_embed_dim), np.float32)
         for start in range(0, len(images), chunk):

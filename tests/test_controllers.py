@@ -258,7 +258,8 @@ def test_drift_hold_keeps_a_started_drift_then_cools_down():
         assert described["hold_steps"] == held and 0 <= described["cooldown_steps"] <= 20
         lengths.add(held)
         # nothing but the drift flag changes
-        for a, b in zip(_drift_run(Coach(drift=True, drift_hold=30), seed, aims), plain):
+        for a, b in zip(_drift_run(Coach(drift=True, drift_hold=30), seed, aims), plain,
+                        strict=True):
             assert {k: a[k] for k in ("steer", "acceleration", "brake")} == {
                 k: b[k] for k in ("steer", "acceleration", "brake")}
     assert len(lengths) > 10  # drawn per episode, U{1..30}

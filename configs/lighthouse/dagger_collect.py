@@ -72,8 +72,9 @@ def get_config(arg="planner1"):
         store, seeds, learner, targets, episodes, extra = lanes[prefix]
         config.store = f"{paths.DAGGER_DATA}/{store}{n}"
         config.base_seed = seeds + 1000 * n
-        config.schedule = [dict(dict(controller="learner", learner=f"dt:{learner(n - 1)}",
-                                     beta=0.0, drift=True, target_returns=list(targets),
-                                     perturb_max_steps=15, round=n, episodes=episodes), **extra)]
+        config.schedule = [{**dict(controller="learner", learner=f"dt:{learner(n - 1)}",
+                                   beta=0.0, drift=True, target_returns=list(targets),
+                                   perturb_max_steps=15, round=n, episodes=episodes), **extra}]
         return config
-    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, ndxN, ndbN or dthN")
+    raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, "
+                     "ndxN, ndbN or dthN")

@@ -162,4 +162,5 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dt", n),
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
-                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25, drift_hold[_hidden|N], nodrift_xN, nodrift_bc_xN")
+                     "drift_xN[_steer], drift_sN, drift_awN, drift_top25, "
+                     "drift_hold[_hidden|N], nodrift_xN, nodrift_bc_xN")
