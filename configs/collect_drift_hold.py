@@ -14,13 +14,17 @@ from configs import collect_small
 DRIFT_HOLD = 30
 
 
+def hold_schedule(drift_hold: int, **hold) -> list[dict]:
+    """The drift coach at the paper's noise levels (30 without noise, 60 medium, 60 high), its
+    drifts held U{1..drift_hold} steps (hold: more coach options, e.g. drift_hold_min)."""
+    return [dict(controller="coach", drift=True, noise_level=level, drift_hold=drift_hold,
+                 episodes=count, **hold)
+            for level, count in ((0.0, 30), (0.5, 60), (1.0, 60))]
+
+
 def get_config():
     config = collect_small.get_config()
     config.store = "data/lighthouse_hold"
     config.base_seed = 25_000
-    config.schedule = [
-        dict(controller="coach", drift=True, noise_level=level, drift_hold=DRIFT_HOLD,
-             episodes=count)
-        for level, count in ((0.0, 30), (0.5, 60), (1.0, 60))
-    ]
+    config.schedule = hold_schedule(DRIFT_HOLD)
     return config

@@ -48,9 +48,10 @@ class Actor:
 class CoachActor(Actor):
     """The aim-point coach (`controllers.Coach`): exact aim point from privileged state."""
 
-    def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0):
+    def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0,
+                 drift_hold_min: int = 1):
         self.coach = controllers.Coach(drift=drift, noise_level=noise_level,
-                                       drift_hold=drift_hold)
+                                       drift_hold=drift_hold, drift_hold_min=drift_hold_min)
         self.name = "coach"
 
     def reset(self, seed, target_return=None):
@@ -85,25 +86,40 @@ class PolicyActor(Actor):
 
     name = "dt"
 
-    def __init__(self, policy, description: dict | None = None):
+    def __init__(self, policy, description: dict | None = None,
+                 hold: tuple[int, int] | None = None):
+        """hold=(H, C): the drift macro (controllers.DriftHold): a drift the DT starts is held
+        for H steps, then none for C; its context holds the drift as executed."""
         self.policy = policy
         self.description = dict(description or {})
-        self._own = None
+        self.hold = None if hold is None else controllers.DriftHold(*hold)
+        if self.hold is not None:
+            self.description.update(hold_steps=self.hold.hold_steps,
+                                    cooldown_steps=self.hold.cooldown_steps)
+        self._own = self._out = None
 
     def reset(self, seed, target_return=None):
         self.policy.reset(target_return=target_return, seed=seed)
+        if self.hold is not None:
+            self.hold.reset()
 
     def act(self, obs, info):
         self._own = self.policy.act(obs)
-        return self._own
+        self._out = self._own if self.hold is None else self.hold(self._own)
+        return self._out
 
     def observe(self, executed, reward):
-        if executed != self._own:  # a perturbation or the expert's step of a mixture
+        if executed != self._own:  # a perturbation, the expert's step of a mixture, the hold
             self.policy.override_action(executed)
+        if self.hold is not None and executed != self._out:
+            self.hold.cancel()  # someone else acted: a drift it started was not executed
         self.policy.observe(reward)
 
     def describe(self):
-        return {"controller": self.name, **self.description}
+        out = {"controller": self.name, **self.description}
+        if self.hold is not None:
+            out["drift_holds"] = self.hold.holds
+        return out
 
 
 class PlannerActor(Actor):

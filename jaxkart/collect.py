@@ -47,7 +47,10 @@ class EpisodeSpec:
     steer_noise: float = 0.0  # exploration: the learner's correlated steer noise, max sigma
     steer_scale_min: float = 1.0  # exploration: the learner's steer times U(this, 1) per episode
     drift_hold: int = 0  # coach only: exploration, its drifts held U{1..this} steps (0: none)
+    drift_hold_min: int = 1  # coach only: the shortest hold drawn, U{this..drift_hold}
     drift_sample: bool = False  # dt learner: drift with its predicted probability (seeded)
+    hold_steps: int = 0  # dt learner: the drift macro, each drift it starts held this long
+    cooldown_steps: int = 0  # dt learner, with hold_steps: then no drift for this many steps
 
 
 CONTROLLERS = ("coach", "ai", "learner")
@@ -58,7 +61,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     """The schedule's groups, in order, as a flat list of episodes with seeds base_seed + i.
 
     A group is dict(controller="coach", drift=..., noise_level=..., episodes=N) (optional
-    drift_hold=30: exploration of how long the coach holds a drift, controllers.Coach),
+    drift_hold=30: exploration of how long the coach holds a drift, controllers.Coach, and
+    drift_hold_min=10: the shortest hold drawn),
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
@@ -66,7 +70,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
     episode; drift_sample=True: a DT drifts with its predicted probability, the Online DT's
-    stochastic rollouts), episodes=N). Every step of a learner episode stores the coach's
+    stochastic rollouts; hold_steps=H, cooldown_steps=C: a DT's drift macro, each drift it
+    starts held H steps then none for C, controllers.DriftHold), episodes=N). Every step of a learner episode stores the coach's
     action as a label ("expert_actions") and whether the coach acted ("expert_acted").
     """
     specs, length = [], None
@@ -96,9 +101,17 @@ def expand_schedule(config) -> list[EpisodeSpec]:
                          round=int(group.get("round", 0)),
                          steer_noise=float(group.get("steer_noise", 0.0)),
                          steer_scale_min=float(group.get("steer_scale_min", 1.0)),
-                         drift_sample=bool(group.get("drift_sample", False)))
-            if extra["drift_sample"] and kind != "dt":
-                raise ValueError(f"drift_sample applies to dt: learners, not {learner!r}")
+                         drift_sample=bool(group.get("drift_sample", False)),
+                         hold_steps=int(group.get("hold_steps", 0)),
+                         cooldown_steps=int(group.get("cooldown_steps", 0)))
+            if (extra["drift_sample"] or extra["hold_steps"]) and kind != "dt":
+                raise ValueError(f"drift_sample and hold_steps apply to dt: learners, not "
+                                 f"{learner!r}")
+            if extra["hold_steps"] < 0 or extra["cooldown_steps"] < 0 or (
+                    extra["cooldown_steps"] and not extra["hold_steps"]):
+                raise ValueError(f"hold_steps and cooldown_steps must be >= 0, and a cooldown "
+                                 f"needs hold_steps >= 1 (not {extra['hold_steps']} and "
+                                 f"{extra['cooldown_steps']})")
             if extra["steer_noise"] < 0:
                 raise ValueError(f"steer_noise must be >= 0, not {extra['steer_noise']}")
             if not 0.0 < extra["steer_scale_min"] <= 1.0:
@@ -110,6 +123,12 @@ def expand_schedule(config) -> list[EpisodeSpec]:
             if int(group["drift_hold"]) < 0:
                 raise ValueError(f"drift_hold must be >= 0, not {group['drift_hold']}")
             extra["drift_hold"] = int(group["drift_hold"])
+            extra["drift_hold_min"] = int(group.get("drift_hold_min", 1))
+            if not 1 <= extra["drift_hold_min"] <= extra["drift_hold"]:
+                raise ValueError(f"drift_hold_min must be in [1, drift_hold="
+                                 f"{extra['drift_hold']}], not {extra['drift_hold_min']}")
+        elif "drift_hold_min" in group:
+            raise ValueError("drift_hold_min applies to coach groups with drift_hold=N only")
         targets = list(group.get("target_returns", [])) or [None]
         if group.get("target_per_metre"):
             length = track_length(config.track) if length is None else length
@@ -129,7 +148,9 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
-                            "steer_noise", "steer_scale_min", "drift_hold", "drift_sample")}
+                            "steer_noise", "steer_scale_min", "drift_hold", "drift_hold_min",
+                            "drift_sample",
+                            "hold_steps", "cooldown_steps")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -176,19 +197,22 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
         return actors.GameAIActor(difficulty=difficulty)
     if spec.controller == "coach":
         return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level,
-                                 drift_hold=spec.drift_hold)
+                                 drift_hold=spec.drift_hold,
+                                 drift_hold_min=spec.drift_hold_min)
     coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
-    learner = _learner(spec.learner, spec.drift_sample)
+    learner = _learner(spec.learner, spec.drift_sample, (spec.hold_steps, spec.cooldown_steps))
     if spec.steer_noise > 0 or spec.steer_scale_min < 1:
         learner = actors.ExplorationActor(learner, spec.steer_noise,
                                           min_scale=spec.steer_scale_min)
     return actors.MixtureActor(coach, learner, beta=spec.beta)
 
 
-def _learner(learner: str, drift_sample: bool = False):
-    """The actor of "dt:<workdir>" or "planner:<workdir>", loaded once per worker process."""
+def _learner(learner: str, drift_sample: bool = False, hold: tuple[int, int] = (0, 0)):
+    """The actor of "dt:<workdir>" or "planner:<workdir>", loaded once per worker process
+    (hold: a DT's drift macro, (0, 0): none)."""
     cache = _WORKER.setdefault("learners", {})
-    if (learner, drift_sample) not in cache:
+    key = (learner, drift_sample, tuple(hold))
+    if key not in cache:
         from jaxkart import actors, checkpoints, workers
 
         kind, _, workdir = learner.partition(":")
@@ -208,13 +232,13 @@ def _learner(learner: str, drift_sample: bool = False):
             described = {"workdir": workdir, "step": step}
             if drift_sample:
                 described["drift_sample"] = True
-            cache[learner, drift_sample] = actors.PolicyActor(pol, described)
+            cache[key] = actors.PolicyActor(pol, described, hold=hold if hold[0] else None)
         else:
             from jaxkart import planner
 
-            cache[learner, drift_sample] = actors.PlannerActor(
+            cache[key] = actors.PlannerActor(
                 planner.make_planner_fn(config, variables), {"workdir": workdir, "step": step})
-    return cache[learner, drift_sample]
+    return cache[key]
 
 
 def episode_meta(actor, result, spec: EpisodeSpec, settings: dict) -> dict:
@@ -316,6 +340,8 @@ def _episode_mismatch(meta: dict, spec: EpisodeSpec | None, race: dict) -> str |
         expected.update(drift=spec.drift, noise_level=spec.noise_level)
         if spec.drift_hold:
             expected["drift_hold"] = spec.drift_hold
+        if spec.drift_hold_min != 1:
+            expected["drift_hold_min"] = spec.drift_hold_min
     if spec.controller == "learner":
         expected.update(learner=spec.learner, round=spec.round)
     for key, value in expected.items():

@@ -44,57 +44,30 @@ def coach_action(aim: np.ndarray, speed: float, drift: bool = True) -> dict:
 DRIFT_COOLDOWN_MAX = 20  # drift-hold exploration: steps without drift after a held one, U{0..20}
 
 
-class Coach:
-    """The aim-point coach, with the exact aim point from the track and optional noise.
+class DriftHold:
+    """Holds each drift that an action starts for `hold_steps` steps, whatever the actions say
+    meanwhile, then allows none for `cooldown_steps` (the coach's drift-hold exploration, and
+    a DT's drift macro: its drift output then only chooses when a drift starts).
 
-    Args:
-      drift: drift on (the heuristic decides) or off (never drifts).
-      noise_level: multiplier nm of the reference noise (0: none, 0.5: medium, 1: high).
-      drift_hold: exploration of how long a drift lasts (0: none, the heuristic's own). Once
-        the heuristic starts a drift it is held for H steps, whatever the heuristic says
-        meanwhile; then no drift for C steps. H ~ U{1..drift_hold} and C ~
-        U{0..DRIFT_COOLDOWN_MAX} are drawn once per episode (as the noise level is), so an
-        episode has one style that a model can read from its context. The heuristic lets go
-        of a drift as soon as the aim point is ahead again, before the game's skid bonus
-        builds up; held drifts earn it (a burst above the difficulty's top speed). Its own
-        generator, drawn from the seed: the aim and speed noise of a seed is the same with or
-        without it.
+    Call it on every step's action: it returns the action to execute. `holds` counts the
+    drifts held since `reset`.
     """
 
-    name = "coach"
+    def __init__(self, hold_steps: int, cooldown_steps: int):
+        if int(hold_steps) < 1 or int(cooldown_steps) < 0:
+            raise ValueError(f"a drift hold needs hold_steps >= 1 and cooldown_steps >= 0, not "
+                             f"{hold_steps} and {cooldown_steps}")
+        self.hold_steps, self.cooldown_steps = int(hold_steps), int(cooldown_steps)
+        self.reset()
 
-    def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0):
-        if int(drift_hold) < 0 or (drift_hold and not drift):
-            raise ValueError(f"drift_hold must be >= 0, and 0 for a coach that never drifts, "
-                             f"not {drift_hold} (drift={drift})")
-        self.drift, self.noise_level = bool(drift), float(noise_level)
-        self.drift_hold = int(drift_hold)
-        self.noise = np.zeros(2)
-        self.rng = np.random.default_rng(0)
-        self.hold_steps, self.cooldown_steps = 0, 0
+    def reset(self) -> None:
         self._held, self._cooldown, self.holds = 0, 0, 0
 
-    def reset(self, seed: int | None = None) -> None:
-        """Draws this episode's noise level from `seed` (the same seed: the same noise)."""
-        self.rng = np.random.default_rng(seed)
-        self.noise = self.rng.uniform(0, 1) ** 2 * np.asarray(NOISE_SCALE) * self.noise_level
-        if self.drift_hold:
-            hold_rng = np.random.default_rng([0 if seed is None else int(seed), 0xD81F7])
-            self.hold_steps = int(hold_rng.integers(1, self.drift_hold + 1))
-            self.cooldown_steps = int(hold_rng.integers(0, DRIFT_COOLDOWN_MAX + 1))
-        self._held, self._cooldown, self.holds = 0, 0, 0
+    def cancel(self) -> None:
+        """Ends a hold or cooldown in progress (the action was not executed)."""
+        self._held, self._cooldown = 0, 0
 
-    def act(self, obs: dict, info: dict) -> dict:
-        aim = np.asarray(info["aim"], np.float64)
-        speed = float(np.linalg.norm(obs["velocity"]))
-        if self.noise_level > 0:
-            aim = aim + self.rng.normal(0.0, self.noise[0], 2)
-            speed = speed + self.rng.normal(0.0, self.noise[1])
-        action = coach_action(aim, speed, self.drift)
-        return self._hold(action) if self.drift_hold else action
-
-    def _hold(self, action: dict) -> dict:
-        """Drift-hold exploration: the drift flag held, then a cooldown (see the class)."""
+    def __call__(self, action: dict) -> dict:
         if self._held > 0:
             self._held -= 1
             if self._held == 0:
@@ -110,10 +83,79 @@ class Coach:
                 self._cooldown = self.cooldown_steps
         return action
 
+
+class Coach:
+    """The aim-point coach, with the exact aim point from the track and optional noise.
+
+    Args:
+      drift: drift on (the heuristic decides) or off (never drifts).
+      noise_level: multiplier nm of the reference noise (0: none, 0.5: medium, 1: high).
+      drift_hold: exploration of how long a drift lasts (0: none, the heuristic's own). Once
+        the heuristic starts a drift it is held for H steps, whatever the heuristic says
+        meanwhile; then no drift for C steps. H ~ U{1..drift_hold} and C ~
+        U{0..DRIFT_COOLDOWN_MAX} are drawn once per episode (as the noise level is), so an
+        episode has one style that a model can read from its context. The heuristic lets go
+        of a drift as soon as the aim point is ahead again, before the game's skid bonus
+        builds up; held drifts earn it (a burst above the difficulty's top speed). Its own
+        generator, drawn from the seed: the aim and speed noise of a seed is the same with or
+        without it.
+      drift_hold_min: the shortest hold drawn, H ~ U{drift_hold_min..drift_hold} (default 1).
+    """
+
+    name = "coach"
+
+    def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0,
+                 drift_hold_min: int = 1):
+        if int(drift_hold) < 0 or (drift_hold and not drift):
+            raise ValueError(f"drift_hold must be >= 0, and 0 for a coach that never drifts, "
+                             f"not {drift_hold} (drift={drift})")
+        if drift_hold and not 1 <= int(drift_hold_min) <= int(drift_hold):
+            raise ValueError(f"drift_hold_min must be in [1, drift_hold={drift_hold}], not "
+                             f"{drift_hold_min}")
+        self.drift, self.noise_level = bool(drift), float(noise_level)
+        self.drift_hold, self.drift_hold_min = int(drift_hold), int(drift_hold_min)
+        self.noise = np.zeros(2)
+        self.rng = np.random.default_rng(0)
+        self.hold = DriftHold(1, 0)  # drawn in reset() when drift_hold > 0
+
+    @property
+    def hold_steps(self) -> int:
+        return self.hold.hold_steps
+
+    @property
+    def cooldown_steps(self) -> int:
+        return self.hold.cooldown_steps
+
+    @property
+    def holds(self) -> int:
+        return self.hold.holds
+
+    def reset(self, seed: int | None = None) -> None:
+        """Draws this episode's noise level from `seed` (the same seed: the same noise)."""
+        self.rng = np.random.default_rng(seed)
+        self.noise = self.rng.uniform(0, 1) ** 2 * np.asarray(NOISE_SCALE) * self.noise_level
+        if self.drift_hold:
+            hold_rng = np.random.default_rng([0 if seed is None else int(seed), 0xD81F7])
+            self.hold = DriftHold(int(hold_rng.integers(self.drift_hold_min,
+                                                        self.drift_hold + 1)),
+                                  int(hold_rng.integers(0, DRIFT_COOLDOWN_MAX + 1)))
+        self.hold.reset()
+
+    def act(self, obs: dict, info: dict) -> dict:
+        aim = np.asarray(info["aim"], np.float64)
+        speed = float(np.linalg.norm(obs["velocity"]))
+        if self.noise_level > 0:
+            aim = aim + self.rng.normal(0.0, self.noise[0], 2)
+            speed = speed + self.rng.normal(0.0, self.noise[1])
+        action = coach_action(aim, speed, self.drift)
+        return self.hold(action) if self.drift_hold else action
+
     def describe(self) -> dict:
         out = {"controller": self.name, "drift": self.drift, "noise_level": self.noise_level,
                "noise": [float(x) for x in self.noise]}
         if self.drift_hold:
+            if self.drift_hold_min != 1:
+                out["drift_hold_min"] = self.drift_hold_min
             out.update(drift_hold=self.drift_hold, hold_steps=self.hold_steps,
                        cooldown_steps=self.cooldown_steps, drift_holds=self.holds)
         return out

@@ -150,6 +150,44 @@ def test_episode_loop_aligns_steps_and_applies_the_perturbation():
     assert record["actor_s"] >= 0 and record["env_s"] >= 0
 
 
+class AlwaysDrift:
+    """A stand-in for jaxkart.policy.Policy that wants to drift every step; it records the
+    actions its context was told were executed (override_action)."""
+
+    def __init__(self):
+        self.overridden, self.t = [], 0
+
+    def reset(self, target_return=None, seed=None):
+        self.overridden, self.t = [], 0
+
+    def act(self, obs):
+        self.t += 1
+        return {"steer": 0.5, "acceleration": 1.0, "drift": 1, "brake": 0}
+
+    def override_action(self, action):
+        self.overridden.append((self.t - 1, action["drift"]))
+
+    def observe(self, reward):
+        pass
+
+
+def test_a_dts_drift_macro_holds_then_cools_down_and_its_context_sees_it():
+    policy = AlwaysDrift()
+    actor = actors.PolicyActor(policy, {"workdir": "w"}, hold=(3, 2))
+    arrays = rollout.run_episode(FakeEnv(16), actor, seed=0, record=True,
+                                 steer_perturbation=np.array([0.0])).arrays
+    drifts = list(arrays["actions"][:, 2].astype(int))
+    # Step 3 is the perturbation (no drift executed): the hold starts afresh at step 4.
+    assert drifts == [1, 1, 1, 0, 1, 1, 1, 0, 0, 1, 1, 1, 0, 0, 1, 1]
+    # The DT's context is told each step whose executed drift was not its own (it wanted 1).
+    assert [t for t, d in policy.overridden] == [i for i, d in enumerate(drifts) if d == 0]
+    assert actor.describe()["hold_steps"] == 3 and actor.describe()["drift_holds"] == 4
+    actor.reset(seed=1)  # a new episode: the macro starts over
+    assert actor.act({}, {})["drift"] == 1 and actor.describe()["drift_holds"] == 1
+    with pytest.raises(ValueError, match="hold_steps >= 1"):
+        actors.PolicyActor(policy, hold=(0, 2))
+
+
 class RenderedFakeEnv(FakeEnv):
     """FakeEnv with frames: frame t is all t, except that `glitch` (a step) draws one pixel
     differently, as a renderer's race would."""
@@ -226,6 +264,10 @@ def test_schedule_learner_groups_and_their_record():
     assert set(collect.spec_record(specs[0])) == {"index", "controller", "drift", "noise_level",
                                                   "seed"}
     assert collect.spec_record(specs[1])["learner"] == "dt:runs/x"
+    Config.schedule = [dict(controller="learner", learner="dt:runs/x", target_returns=[300],
+                            hold_steps=16, cooldown_steps=6, episodes=1)]
+    held = collect.spec_record(collect.expand_schedule(Config)[0])
+    assert (held["hold_steps"], held["cooldown_steps"]) == (16, 6)
     for bad, match in ((dict(controller="learner", learner="nope", episodes=1), "learner="),
                        (dict(controller="learner", learner="dt:runs/x", episodes=1),
                         "target_returns"),
@@ -236,7 +278,13 @@ def test_schedule_learner_groups_and_their_record():
                        (dict(controller="learner", learner="planner:x", steer_scale_min=0,
                              episodes=1), "steer_scale_min"),
                        (dict(controller="learner", learner="planner:x", drift_sample=True,
-                             episodes=1), "drift_sample")):
+                             episodes=1), "drift_sample"),
+                       (dict(controller="learner", learner="planner:x", hold_steps=10,
+                             episodes=1), "hold_steps"),
+                       (dict(controller="learner", learner="dt:x", target_returns=[1],
+                             cooldown_steps=3, episodes=1), "cooldown needs"),
+                       (dict(controller="learner", learner="dt:x", target_returns=[1],
+                             hold_steps=-2, episodes=1), "must be >= 0")):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match=match):
             collect.expand_schedule(Config)
@@ -256,9 +304,27 @@ def test_schedule_drift_hold_reaches_the_coach_and_its_record():
     meta = {"index": 0, "seed": 0, "controller": "coach", "drift": True, "noise_level": 0.5,
             "drift_hold": 20}
     assert "drift_hold=20" in collect._episode_mismatch(meta, specs[0], {})
+    assert "drift_hold_min" not in collect.spec_record(specs[0])  # at its default: older stores
+    # The shortest hold drawn: every episode's hold in [10, 24], and its record says so.
+    Config.schedule = [dict(controller="coach", drift=True, noise_level=0.0, drift_hold=24,
+                            drift_hold_min=10, episodes=30)]
+    focused = collect.expand_schedule(Config)
+    assert collect.spec_record(focused[0])["drift_hold_min"] == 10
+    holds = []
+    for spec in focused:
+        coach = collect.make_actor(spec, difficulty=0).coach
+        coach.reset(spec.seed)
+        holds.append(coach.hold_steps)
+        assert coach.describe()["drift_hold_min"] == 10
+    assert min(holds) >= 10 and max(holds) <= 24 and len(set(holds)) > 5
+    assert "drift_hold_min=1" in collect._episode_mismatch(
+        dict(meta, drift_hold=24, noise_level=0.0, drift_hold_min=1), focused[0], {})
     for bad in (dict(controller="coach", drift=False, drift_hold=10, episodes=1),
                 dict(controller="learner", learner="planner:x", drift_hold=10, episodes=1),
-                dict(controller="coach", drift=True, drift_hold=-2, episodes=1)):
+                dict(controller="coach", drift=True, drift_hold=-2, episodes=1),
+                dict(controller="coach", drift=True, drift_hold=10, drift_hold_min=11,
+                     episodes=1),
+                dict(controller="coach", drift=True, drift_hold_min=5, episodes=1)):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match="drift_hold"):
             collect.expand_schedule(Config)

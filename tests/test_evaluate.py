@@ -155,7 +155,19 @@ def test_parse_controllers():
     assert sampled.name == "dt:full#target=300#drift_sample=1" and sampled.drift_sample
     assert sampled.describe()["drift_sample"] is True and "drift_sample" not in own.describe()
     assert not parse_controller("dt:runs/full#drift_sample=0").drift_sample
-    for bad, message in (("dt:runs/full#drift_sample=2", "drift_sample is 1"),("dt:runs/full#target=300#target_per_metre=0.3", "not both"),
+    # The drift macro: a hold and its cooldown, in the name and the identity.
+    held = parse_controller("dt:runs/full#target=360#hold=16#cooldown=6")
+    assert held.name == "dt:full#target=360#hold=16#cooldown=6"
+    assert (held.hold_steps, held.cooldown_steps) == (16, 6)
+    assert held.describe()["hold_steps"] == 16 and "hold_steps" not in own.describe()
+    assert parse_controller("dt:runs/full#hold=12").cooldown_steps == 0
+    for bad, message in (("dt:runs/full#drift_sample=2", "drift_sample is 1"),
+                         ("dt:runs/full#hold=0", "hold >= 1"),
+                         ("dt:runs/full#hold=2.5", "whole number"),
+                         ("dt:runs/full#hold=4#cooldown=-1", "cooldown >= 0"),
+                         ("dt:runs/full#cooldown=3", "needs #hold"),
+                         ("planner:runs/p#hold=10", "dt: controllers only"),
+                         ("dt:runs/full#target=300#target_per_metre=0.3", "not both"),
                          ("dt:runs/full#target=abc", "target=<a number>"),
                          ("dt:runs/full#speed=3", "target=<a number>"),
                          ("dt:runs/full#target=3#target=4", "each once"),
@@ -319,19 +331,25 @@ def test_decision_transformer_end_to_end(dt_workdir, tmp_path):
     out = tmp_path / "eval"
     # Two episodes each (run 0 and the unperturbed lap): rendered DT episodes are slow here.
     run = evaluate_py("--controllers", f"tiny=dt:{dt_workdir}@latest,coach,"
-                      f"low=dt:{dt_workdir}@latest#target_per_metre=0.0227#drift_threshold=-1e9",
+                      f"low=dt:{dt_workdir}@latest#target_per_metre=0.0227#drift_threshold=-1e9,"
+                      f"held=dt:{dt_workdir}@latest#drift_threshold=-1e9#hold=3#cooldown=2",
                       "--runs", 1,
                       "--max_steps", 60, "--video", "--video_format", "gif", "--out", out)
     assert run.returncode == 0, run.stderr[-3000:]
     markdown = (out / "results.md").read_text()
     for heading in ("## Steps", "## Returns", "## Unperturbed lap"):
-        assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach", "low"]
+        assert [r[0] for r in table_rows(markdown, heading)] == ["tiny", "coach", "low", "held"]
     assert "Target returns other than the protocol's: low 20." in markdown
     low = json.loads((out / "runs" / "low" / "run_0000.json").read_text())
     # 0.0227 per metre of lighthouse's 880 m lap: a target of 20.0
     assert (low["target_return"], low["drift_threshold"]) == (20.0, -1e9)
     # a threshold no logit stays under: every step drifts but the perturbation's
     assert low["drift_steps"] == low["steps"] - low["perturb_steps"] > 0
+    # The same DT with the drift macro: drifts of 3 steps, 2 without between them.
+    held = json.loads((out / "runs" / "held" / "unperturbed.json").read_text())
+    assert (held["hold_steps"], held["cooldown_steps"]) == (3, 2) and held["drift_holds"] >= 10
+    assert 3 * (held["drift_holds"] - 1) < held["drift_steps"] <= 3 * held["drift_holds"]
+    assert held["drift_steps"] < 0.7 * held["steps"]
     records = [json.loads((out / "runs" / "tiny" / f"{r}.json").read_text())
                for r in ("run_0000", "unperturbed")]
     assert all(r["rendered"] and r["steps"] == 60 and r["checkpoint_step"] == 1

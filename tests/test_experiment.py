@@ -18,7 +18,7 @@ ROOT = Path(__file__).parent.parent
 EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_dagger.py",
                "configs/lighthouse/dt_online.py", "configs/lighthouse/dt_explore.py",
                "configs/lighthouse/nodrift_explore.py", "configs/lighthouse/drift_hold.py",
-               "configs/lighthouse/paper.py"]
+               "configs/lighthouse/drift_macro.py", "configs/lighthouse/paper.py"]
 
 
 def load_config(spec: str):
@@ -90,6 +90,41 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
         first = load_config(stages[f"{model}0"]["config"])
         assert first.init_encoder_from == "results/lighthouse/model"
         assert first.model.frozen_encoder and first.model.condition_on_return is returns
+    # The drift-macro lane, per training seed: each seed's own models and rollouts, driven
+    # with the macro, every round training from the one before on both hold sets and its own.
+    from configs.lighthouse import dt
+
+    workdirs = set()
+    for family, seed in [(f, s) for f in ("drift", "full") for s in stages_module.MACRO_SEEDS]:
+        suffix, lane = (f"_s{seed}" if seed else ""), dt.MACRO_LANES[family]
+        first = load_config(stages[f"{family}_macro{suffix}"]["config"])
+        assert ("acceleration" in first.model.predict) is (family == "full")
+        assert first.init_from == "results/lighthouse/model" and first.seed == seed
+        assert first.data.shuffle_seed == seed
+        assert first.data.store == "data/lighthouse_hold,data/lighthouse_hold_focus"
+        for n in range(1, stages_module.MACRO_ROUNDS + 1):
+            rollout = collect.expand_schedule(
+                load_config(stages[f"collect_{lane}_r{n}{suffix}"]["config"]))
+            previous = stages[f"{family}_macro{n - 1 if n > 1 else ''}{suffix}"]["workdir"]
+            assert {s.learner for s in rollout} == {f"dt:{previous}"}
+            assert {(s.hold_steps, s.cooldown_steps) for s in rollout} == {dt.MACRO}
+            config = load_config(stages[f"{family}_macro{n}{suffix}"]["config"])
+            assert config.init_from == previous and config.seed == seed
+            assert config.model.predict == first.model.predict
+            assert config.data.action_labels == "executed"  # the Online DT's way
+            assert config.data.store.split(",")[2:] == [
+                f"data/closed_loop/{lane}_r{r}{suffix}" for r in range(1, n + 1)]
+            workdirs.add(stages[f"{family}_macro{n}{suffix}"]["workdir"])
+    assert len(workdirs) == 2 * len(stages_module.MACRO_SEEDS) * stages_module.MACRO_ROUNDS
+    control = load_config(stages["drift_macro1_expert"]["config"])
+    assert control.data.action_labels == "expert"  # DAgger's labels on the same rollouts
+    assert control.data.store == load_config(stages["drift_macro1"]["config"]).data.store
+    assert control.init_from == stages["drift_macro"]["workdir"]
+    rows = stages_module.macro_rows(1, seed=2)
+    assert rows[2].startswith("DriftModel_r1_macro_s2=dt:runs/closed_loop/drift_macro_r1_s2#")
+    assert f"#hold={dt.MACRO[0]}#cooldown={dt.MACRO[1]}" in rows[2]
+    assert rows[3].startswith("DriftModel_r1_macro_l2_s2=") and rows[3].endswith(
+        f"#drift_threshold={stages_module.MACRO_THRESHOLD:g}")
 
 
 def test_cli_lists_dry_runs_and_refuses_unknown_stages():

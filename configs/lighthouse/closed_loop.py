@@ -16,4 +16,10 @@ from configs.lighthouse import stages as s
 def stages():
     return (s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane()
             + s.nodrift_explore_lane() + s.nodrift_explore_lane(bc=True) + s.hold_lane()
-            + [s.report()])
+            + [x for x in _macro() if x["name"] != "collect_drift_hold"] + [s.report()])
+
+
+def _macro():
+    from configs.lighthouse import drift_macro
+
+    return drift_macro.stages()

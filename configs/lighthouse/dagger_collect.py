@@ -25,8 +25,13 @@ control (dt.nodrift_workdir(n, bc=True)).
 round N-1 of that lane (round 0: dt.py:drift_hold) drives alone at targets up to the best
 return of the drift-hold data, its drift drawn with its predicted probability (drift_sample),
 from a start perturbation; its episodes keep their true returns.
+"dtmN" (and "dtmN_sS", training seed S; "ftmN[_sS]": the FullModel's): round N of the
+drift-macro lane: the DriftModel of
+round N-1 of that lane and seed (round 0: dt.py:drift_macro) drives alone with its drift macro
+(dt.MACRO: each drift it starts held, then a cooldown) at targets up to the best return of the
+drift-hold data, from a start perturbation; its episodes keep their true returns.
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
-/ 110_000 + 1000 N + i;
+/ 110_000 / 120_000 (ftm: 150_000) + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
 
@@ -66,6 +71,23 @@ def get_config(arg="planner1"):
         "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
                 dict(steer_scale_min=STEER_SCALE_MIN)),
     }
+    if arg.startswith(("dtm", "ftm")):
+        family = {"dtm": "drift", "ftm": "full"}[arg[:3]]
+        name, seed = dt._seeded(arg)
+        n = int(name[3:]) if name[3:].isdigit() else 0
+        if n < 1:
+            raise ValueError(f"unknown closed-loop collection {arg!r}: dtmN[_sS] or "
+                             f"ftmN[_sS], N >= 1")
+        suffix = f"_s{seed}" if seed else ""
+        config.store = f"{paths.DAGGER_DATA}/{arg[:3]}_r{n}{suffix}"
+        config.base_seed = (120_000 if family == "drift" else 150_000) + 10_000 * seed + 1000 * n
+        hold, cooldown = dt.MACRO
+        learner = dt.macro_workdir(n - 1, seed, family)
+        config.schedule = [dict(controller="learner", learner=f"dt:{learner}",
+                                beta=0.0, drift=True, target_returns=list(HOLD_TARGETS),
+                                perturb_max_steps=15, round=n, hold_steps=hold,
+                                cooldown_steps=cooldown, episodes=EXPLORE_EPISODES)]
+        return config
     prefix = arg.rstrip("0123456789")
     if prefix in lanes and arg[len(prefix):]:
         n = int(arg[len(prefix):])
@@ -77,4 +99,4 @@ def get_config(arg="planner1"):
                                    perturb_max_steps=15, round=n, episodes=episodes), **extra}]
         return config
     raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, "
-                     "ndxN, ndbN or dthN")
+                     "ndxN, ndbN, dthN or dtmN[_sS]")

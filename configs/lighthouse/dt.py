@@ -44,6 +44,21 @@ a drift (measured), so this one must tell a drift from the frames and velocities
 N-1 on the drift-hold data and the lane's own stochastic rollouts of rounds 1..N
 (dagger_collect.py:dthN), their executed actions and true returns-to-go, the best tenth by
 return counting three times.
+"drift_macro" (and "drift_macro_sS", training seed S): the shipped DriftModel trained 2000
+more steps on both drift-hold sets (configs/collect_drift_hold.py and collect_hold_focus.py),
+their executed actions and true returns-to-go, the best tenth by return counting three times.
+It drives with the drift macro (evaluation "#hold=H#cooldown=C", controllers.DriftHold): each
+drift it starts is held H steps, then none for C, as the data's coach held its drifts; so its
+drift output only chooses when a drift starts.
+"drift_macroN" (and "drift_macroN_sS"): the macro lane's round N: 800 more steps from round N-1
+(of the same seed) on both drift-hold sets and the lane's own rollouts of rounds 1..N
+(dagger_collect.py:dtmN), their executed actions and true returns-to-go (the Online DT's way),
+the best tenth counting three times. "drift_macroN_expert": the same with the coach's labels as
+the rollouts' targets (DAgger's way; the context keeps the executed actions): its steer, and its
+own drift decision without the hold, meant to teach where a drift starts (measured in round 1:
+it drifts far too often, 14 of 14 laps were slow or unfinished).
+"full_macro[N][_sS]": the same for the FullModel (its acceleration learned as well; the
+rollouts of its rounds: dagger_collect.py:ftmN).
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
 return (self-imitation of the fastest laps, returns-to-go kept).
 """
@@ -80,6 +95,25 @@ def hold_workdir(round_: int) -> str:
     return HOLD_WORKDIR if round_ == 0 else f"{HOLD_WORKDIR}_r{round_}"
 
 
+MACRO = (16, 6)  # the drift macro the drift_macro models drive with: (hold, cooldown) steps
+
+
+MACRO_LANES = {"drift": "dtm", "full": "ftm"}  # the macro lanes' rollout stores, per family
+
+
+def macro_workdir(round_: int, seed: int = 0, family: str = "drift") -> str:
+    """The drift-macro lane's model of a round and training seed (family "drift": the
+    DriftModel; "full": the FullModel, its acceleration learned too)."""
+    return (f"{paths.CLOSED}/{family}_macro" + (f"_r{round_}" if round_ else "")
+            + (f"_s{seed}" if seed else ""))
+
+
+def _seeded(arg: str) -> tuple[str, int]:
+    """"drift_macro2_s1" -> ("drift_macro2", 1); no "_sS": seed 0."""
+    name, sep, seed = arg.rpartition("_s")
+    return (name, int(seed)) if sep and seed.isdigit() else (arg, 0)
+
+
 def nodrift_workdir(round_: int, bc: bool = False) -> str:
     """The no-drift exploring lane's model of a round (0: its offline NoDriftModel); bc: its
     behaviour-cloning control's."""
@@ -96,11 +130,12 @@ def soft_workdir(round_: int) -> str:
     return f"{paths.CLOSED}/drift_s{round_}"
 
 
-def _stores(lane: str, n: int, coach: list[str] | None = None) -> str:
+def _stores(lane: str, n: int, coach: list[str] | None = None, seed: int = 0) -> str:
     """The coach's data (default: both sets) and a closed-loop lane's episodes of rounds 1..n
-    (data/closed_loop)."""
+    (data/closed_loop; a training seed S > 0 has its own: <lane>_r<N>_s<S>)."""
+    suffix = f"_s{seed}" if seed else ""
     return ",".join((coach or [paths.PAPER, paths.NODRIFT])
-                    + [f"{paths.DAGGER_DATA}/{lane}_r{r}" for r in range(1, n + 1)])
+                    + [f"{paths.DAGGER_DATA}/{lane}_r{r}{suffix}" for r in range(1, n + 1)])
 
 
 def get_config(arg="drift_k60"):
@@ -152,6 +187,27 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dth", n, [paths.HOLD]),
                                 init_from=hold_workdir(n - 1), data__upweight_fraction=0.1,
                                 data__upweight=3)
+    if arg.startswith(("drift_macro", "full_macro")):
+        family = arg.split("_")[0]
+        name, seed = _seeded(arg)
+        expert = name.endswith("_expert")
+        rest = name.removesuffix("_expert")[len(f"{family}_macro"):]
+        if rest and not rest.isdigit():
+            raise ValueError(f"unknown DT stage {arg!r}: drift_macro[N][_sS] or "
+                             f"full_macro[N][_sS]")
+        n = int(rest or 0)
+        config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
+                                  data__upweight_fraction=0.1, data__upweight=3)
+        if family == "full":  # the FullModel: its acceleration learned too
+            config.model.predict = ("steer", "acceleration", "drift")
+        if n == 0:
+            return paths.set_fields(config, data__store=f"{paths.HOLD},{paths.HOLD_FOCUS}",
+                                    init_from=SHIPPED, train__steps=2000)
+        return paths.set_fields(config, data__store=_stores(MACRO_LANES[family], n,
+                                                            [paths.HOLD, paths.HOLD_FOCUS],
+                                                            seed),
+                                init_from=macro_workdir(n - 1, seed, family),
+                                data__action_labels="expert" if expert else "executed")
     if arg == "drift_top25":
         return paths.set_fields(config, init_from=explore_workdir(0), data__top_fraction=0.25)
     if arg.startswith("drift_r"):
@@ -163,4 +219,5 @@ def get_config(arg="drift_k60"):
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
                      "drift_xN[_steer], drift_sN, drift_awN, drift_top25, "
-                     "drift_hold[_hidden|N], nodrift_xN, nodrift_bc_xN")
+                     "drift_hold[_hidden|N], drift_macro[N][_sS], full_macro[N][_sS], nodrift_xN, "
+                     "nodrift_bc_xN")

@@ -84,6 +84,65 @@ def hold_lane():
     return out
 
 
+MACRO_ROUNDS = 2
+MACRO_SEEDS = (0, 1, 2)
+
+
+MACRO_THRESHOLD = -2.0  # drift when the logit exceeds it: chosen by a screen (seeds 9000+)
+
+
+def macro_rows(n: int, seed: int = 0, family: str = "drift") -> list[str]:
+    """The drift-macro lane's rows of one model family and training seed, round 0 to n, each
+    driving with the drift macro dt.MACRO at the drift-hold target: drifting when the logit
+    exceeds 0, and (_l2) when it exceeds MACRO_THRESHOLD."""
+    hold, cooldown = dt.MACRO
+    suffix = f"_s{seed}" if seed else ""
+    model = {"drift": "DriftModel", "full": "FullModel"}[family]
+    out = []
+    for r in range(n + 1):
+        spec = (f"dt:{dt.macro_workdir(r, seed, family)}#target={HOLD_TARGET:g}"
+                f"#hold={hold}#cooldown={cooldown}")
+        out += [f"{model}_r{r}_macro{suffix}={spec}",
+                f"{model}_r{r}_macro_l2{suffix}={spec}#drift_threshold={MACRO_THRESHOLD:g}"]
+    return out
+
+
+def macro_lane(seed: int = 0, rounds: int = MACRO_ROUNDS, family: str = "drift"):
+    """The drift macro: a DriftModel (family "full": a FullModel) trained on both drift-hold
+    sets (the first, and the one focused on the hold lengths whose laps were fast:
+    configs/collect_hold_focus.py) drives with each drift it starts held, then a cooldown, as
+    the coach's were (dt.MACRO); then the Online DT's rounds, its own macro laps joining the
+    data with their true returns. One training seed's lane (seed > 0: its own rollouts and
+    models, _sS)."""
+    suffix = f"_s{seed}" if seed else ""
+    lane = dt.MACRO_LANES[family]
+    out = [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
+           dict(name="collect_hold_focus", run="collect", config="configs/collect_hold_focus.py"),
+           dict(name=f"{family}_macro{suffix}", run="train",
+                config=f"configs/lighthouse/dt.py:{family}_macro{suffix}",
+                workdir=dt.macro_workdir(0, seed, family)),
+           evaluation(f"eval_{lane}_r0{suffix}", macro_rows(0, seed, family))]
+    for n in range(1, rounds + 1):
+        out += [dict(name=f"collect_{lane}_r{n}{suffix}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{suffix}"),
+                dict(name=f"{family}_macro{n}{suffix}", run="train",
+                     config=f"configs/lighthouse/dt.py:{family}_macro{n}{suffix}",
+                     workdir=dt.macro_workdir(n, seed, family))]
+        rows = macro_rows(n, seed, family)
+        if n == 1 and family == "drift" and seed == 0:  # the labels' control: DAgger's
+            out.append(dict(name="drift_macro1_expert", run="train",
+                            config="configs/lighthouse/dt.py:drift_macro1_expert",
+                            workdir=f"{dt.macro_workdir(1)}_expert"))
+            rows = rows + [macro_expert_row()]
+        out.append(evaluation(f"eval_{lane}_r{n}{suffix}", rows))
+    return out
+
+
+def macro_expert_row() -> str:
+    hold, cooldown = dt.MACRO
+    return (f"DriftModel_r1_macro_expert=dt:{dt.macro_workdir(1)}_expert"
+            f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
+
 
 def nodrift_rows(n: int, bc: bool = False) -> list[str]:
     """The no-drift exploring lane's rows, round 0 (the offline NoDriftModel) to n (bc: its
@@ -118,7 +177,9 @@ def report():
     """Every row of the lanes in one table (plays nothing new once the lanes are done)."""
     return evaluation("eval_all", planner_rows(PLANNER_ROUNDS) + dt_rows(DT_ROUNDS)
                       + explore_rows(EXPLORE_ROUNDS) + nodrift_rows(NODRIFT_ROUNDS)
-                      + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows(HOLD_ROUNDS))
+                      + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows(HOLD_ROUNDS)
+                      + [r for family in ("drift", "full") for seed in MACRO_SEEDS
+                         for r in macro_rows(MACRO_ROUNDS, seed, family)] + [macro_expert_row()])
 
 
 def planner_lane():

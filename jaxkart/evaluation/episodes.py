@@ -60,7 +60,8 @@ def make_actor(spec: ControllerSpec, protocol: Protocol):
                                     max_steps=protocol.max_steps,
                                     drift_threshold=spec.drift_threshold or 0.0,
                                     drift_sample=spec.drift_sample)
-        return actors.PolicyActor(pol, {"workdir": spec.workdir})
+        hold = (spec.hold_steps, spec.cooldown_steps) if spec.hold_steps else None
+        return actors.PolicyActor(pol, {"workdir": spec.workdir}, hold=hold)
     if spec.kind == "planner":
         from jaxkart import checkpoints, planner  # lazily: only planner workers need JAX
 
@@ -165,6 +166,9 @@ def run_job(job: EpisodeJob) -> dict:
         record["drift_threshold"] = spec.drift_threshold or 0.0
         if spec.drift_sample:
             record["drift_sample"] = True
+        if spec.hold_steps:
+            record.update(hold_steps=spec.hold_steps, cooldown_steps=spec.cooldown_steps,
+                          drift_holds=actor.describe()["drift_holds"])
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path

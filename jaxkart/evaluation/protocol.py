@@ -16,9 +16,11 @@ The unperturbed lap (seed base_seed, no perturbation) of each controller is repo
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
 "coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
 Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
-[#drift_sample=1]" (R: that DT's own target return, instead of --target_return; for a sweep,
-one name per target; L: it drifts when its drift logit exceeds L, not 0; drift_sample=1: it
-drifts with its predicted probability, each step a draw seeded by the run's seed), and
+[#drift_sample=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
+--target_return; for a sweep, one name per target; L: it drifts when its drift logit exceeds L,
+not 0; drift_sample=1: it drifts with its predicted probability, each step a draw seeded by the
+run's seed; hold=H: each drift it starts is held H steps, then none for C, default 0: the drift
+macro of controllers.DriftHold), and
 aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
@@ -44,13 +46,14 @@ BUILTIN_CONTROLLERS = {
 }
 CONTROLLER_HELP = ("use coach, coach_drift, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
-                   "[#drift_threshold=L][#drift_sample=1] or "
+                   "[#drift_threshold=L][#drift_sample=1][#hold=H[#cooldown=C]] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 # "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
 # many times the track's lap length (times the laps), for a model that drives many tracks.
-DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample")
+DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample", "hold",
+              "cooldown")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -73,6 +76,8 @@ class ControllerSpec:
     drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
     target_per_metre: float | None = None  # dt: target_return = this * the track's laps' length
     drift_sample: bool = False  # dt: drift with its predicted probability (seeded draws)
+    hold_steps: int = 0  # dt: each drift it starts held this many steps (0: no drift macro)
+    cooldown_steps: int = 0  # dt, with hold_steps: then no drift for this many steps
 
     @property
     def render(self) -> bool:
@@ -109,6 +114,8 @@ class ControllerSpec:
             out["target_per_metre"] = self.target_per_metre
         if self.drift_sample:
             out["drift_sample"] = True
+        if self.hold_steps:
+            out.update(hold_steps=self.hold_steps, cooldown_steps=self.cooldown_steps)
         return out
 
     def effective_target_return(self, protocol: Protocol) -> float:
@@ -140,13 +147,21 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
             number = None
         if number is None or not np.isfinite(number):
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
-                                  f"target_per_metre=<a number>, drift_threshold=<a number> or "
-                                  f"drift_sample=1, each once, e.g. "
+                                  f"target_per_metre=<a number>, drift_threshold=<a number>, "
+                                  f"drift_sample=1, hold=<steps> or cooldown=<steps>, each "
+                                  f"once, e.g. "
                                   f"dt:runs/full#target=300#drift_threshold=-1")
         if key == "drift_sample" and number not in (0.0, 1.0):
             raise EvaluationError(f"controller {text!r}: drift_sample is 1 (sample the drift) "
                                   f"or 0, not {value}")
+        if key in ("hold", "cooldown") and (number != int(number)
+                                            or number < (1 if key == "hold" else 0)):
+            raise EvaluationError(f"controller {text!r}: {key} is a whole number of steps "
+                                  f"(hold >= 1, cooldown >= 0), not {value}")
         values[key] = number
+    if "cooldown" in values and "hold" not in values:
+        raise EvaluationError(f"controller {text!r}: #cooldown= needs #hold=H (the steps a "
+                              f"drift is held before the cooldown)")
     if prefix != "dt":
         raise EvaluationError(f"controller {text!r}: #{'/#'.join(values)}= is for dt: "
                               f"controllers only (a planner has no return to condition on)")
@@ -177,6 +192,7 @@ def parse_controller(text: str) -> ControllerSpec:
     drift_threshold = options.get("drift_threshold")
     target_per_metre = options.get("target_per_metre")
     drift_sample = bool(options.get("drift_sample", 0.0))
+    hold_steps, cooldown_steps = int(options.get("hold", 0)), int(options.get("cooldown", 0))
     if target_return is not None and target_per_metre is not None:
         raise EvaluationError(f"controller {text!r}: give #target or #target_per_metre, not both")
     which = "best"
@@ -198,11 +214,14 @@ def parse_controller(text: str) -> ControllerSpec:
         name += f"#drift_threshold={drift_threshold:g}"
     if drift_sample and not named:
         name += "#drift_sample=1"
+    if hold_steps and not named:
+        name += f"#hold={hold_steps}#cooldown={cooldown_steps}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
                           drift_threshold=drift_threshold, target_per_metre=target_per_metre,
-                          drift_sample=drift_sample)
+                          drift_sample=drift_sample, hold_steps=hold_steps,
+                          cooldown_steps=cooldown_steps)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
