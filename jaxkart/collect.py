@@ -71,8 +71,9 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
     episode; drift_sample=True: a DT drifts with its predicted probability, the Online DT's
     stochastic rollouts; hold_steps=H, cooldown_steps=C: a DT's drift macro, each drift it
-    starts held H steps then none for C, controllers.DriftHold), episodes=N). Every step of a learner episode stores the coach's
-    action as a label ("expert_actions") and whether the coach acted ("expert_acted").
+    starts held H steps then none for C, controllers.DriftHold), episodes=N). Every step of a
+    learner episode stores the coach's action as a label ("expert_actions") and whether the
+    coach acted ("expert_acted").
     """
     specs, length = [], None
     for group in config.schedule:
@@ -149,8 +150,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
                             "steer_noise", "steer_scale_min", "drift_hold", "drift_hold_min",
-                            "drift_sample",
-                            "hold_steps", "cooldown_steps")}
+                            "drift_sample", "hold_steps", "cooldown_steps")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:

@@ -120,11 +120,13 @@ class Coach:
 
     @property
     def hold_steps(self) -> int:
-        return self.hold.hold_steps
+        """This episode's H (0: no drift-hold exploration)."""
+        return self.hold.hold_steps if self.drift_hold else 0
 
     @property
     def cooldown_steps(self) -> int:
-        return self.hold.cooldown_steps
+        """This episode's C (0: no drift-hold exploration)."""
+        return self.hold.cooldown_steps if self.drift_hold else 0
 
     @property
     def holds(self) -> int:

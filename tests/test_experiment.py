@@ -116,6 +116,9 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
                 f"data/closed_loop/{lane}_r{r}{suffix}" for r in range(1, n + 1)]
             workdirs.add(stages[f"{family}_macro{n}{suffix}"]["workdir"])
     assert len(workdirs) == 2 * len(stages_module.MACRO_SEEDS) * stages_module.MACRO_ROUNDS
+    for bad in ("drift_macro_expert", "drift_macroX", "full_macro2x_s1"):
+        with pytest.raises(ValueError, match="unknown DT stage"):
+            load_config(f"configs/lighthouse/dt.py:{bad}")
     control = load_config(stages["drift_macro1_expert"]["config"])
     assert control.data.action_labels == "expert"  # DAgger's labels on the same rollouts
     assert control.data.store == load_config(stages["drift_macro1"]["config"]).data.store

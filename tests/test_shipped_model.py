@@ -1,4 +1,5 @@
-"""The shipped lighthouse DT (results/lighthouse/model): small, finite, loads, and drives."""
+"""The shipped lighthouse DTs (results/lighthouse/model, and model_macro: the drift-macro
+DriftModel): small, finite, load; the first drives."""
 
 from __future__ import annotations
 
@@ -15,14 +16,17 @@ from jaxkart import checkpoints, export
 
 ROOT = Path(__file__).parent.parent
 MODEL = ROOT / "results" / "lighthouse" / "model"
+# The drift-macro DriftModel (session 13), driven with #hold=16#cooldown=6 at target 360
+MACRO_MODEL = ROOT / "results" / "lighthouse" / "model_macro"
 
 
-def test_shipped_model_is_parameters_only_and_loads():
-    info = json.loads((MODEL / "model.json").read_text())
-    assert info["task"] == "dt" and export.directory_bytes(MODEL) <= export.MAX_BYTES
-    assert not (MODEL / "checkpoints").exists()
-    config, variables = checkpoints.load_for_inference(MODEL, "best")
-    assert config.task == "dt"
+@pytest.mark.parametrize("model", [MODEL, MACRO_MODEL], ids=["model", "model_macro"])
+def test_shipped_model_is_parameters_only_and_loads(model):
+    info = json.loads((model / "model.json").read_text())
+    assert info["task"] == "dt" and export.directory_bytes(model) <= export.MAX_BYTES
+    assert not (model / "checkpoints").exists()
+    config, variables = checkpoints.load_for_inference(model, "best")
+    assert config.task == "dt" and tuple(config.model.predict) == ("steer", "drift")
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables))
 
 

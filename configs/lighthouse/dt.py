@@ -56,7 +56,7 @@ drift output only chooses when a drift starts.
 the best tenth counting three times. "drift_macroN_expert": the same with the coach's labels as
 the rollouts' targets (DAgger's way; the context keeps the executed actions): its steer, and its
 own drift decision without the hold, meant to teach where a drift starts (measured in round 1:
-it drifts far too often, 14 of 14 laps were slow or unfinished).
+3 of 20 laps finished, though it drifts no more often than before).
 "full_macro[N][_sS]": the same for the FullModel (its acceleration learned as well; the
 rollouts of its rounds: dagger_collect.py:ftmN).
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
@@ -192,9 +192,9 @@ def get_config(arg="drift_k60"):
         name, seed = _seeded(arg)
         expert = name.endswith("_expert")
         rest = name.removesuffix("_expert")[len(f"{family}_macro"):]
-        if rest and not rest.isdigit():
-            raise ValueError(f"unknown DT stage {arg!r}: drift_macro[N][_sS] or "
-                             f"full_macro[N][_sS]")
+        if (rest and not rest.isdigit()) or (expert and not rest):
+            raise ValueError(f"unknown DT stage {arg!r}: drift_macro[N[_expert]][_sS] or "
+                             f"full_macro[N[_expert]][_sS]")
         n = int(rest or 0)
         config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
                                   data__upweight_fraction=0.1, data__upweight=3)
