@@ -26,10 +26,10 @@ round N-1 of that lane (round 0: dt.py:drift_hold) drives alone at targets up to
 return of the drift-hold data, its drift drawn with its predicted probability (drift_sample),
 from a start perturbation; its episodes keep their true returns.
 "dtmN" (and "dtmN_sS", training seed S; "ftmN[_sS]": the FullModel's): round N of the
-drift-macro lane: the DriftModel of
-round N-1 of that lane and seed (round 0: dt.py:drift_macro) drives alone with its drift macro
-(dt.MACRO: each drift it starts held, then a cooldown) at targets up to the best return of the
-drift-hold data, from a start perturbation; its episodes keep their true returns.
+drift-macro lane: the DriftModel of round N-1 of that lane and seed (round 0:
+dt.py:drift_macro) drives alone with its drift macro (dt.MACRO: each drift it starts held, then
+a cooldown) at targets up to the best return of the drift-hold data, from a start
+perturbation; its episodes keep their true returns.
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000) + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
@@ -99,4 +99,4 @@ def get_config(arg="planner1"):
                                    perturb_max_steps=15, round=n, episodes=episodes), **extra}]
         return config
     raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, "
-                     "ndxN, ndbN, dthN or dtmN[_sS]")
+                     "ndxN, ndbN, dthN, dtmN[_sS] or ftmN[_sS]")
