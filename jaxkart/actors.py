@@ -49,9 +49,10 @@ class CoachActor(Actor):
     """The aim-point coach (`controllers.Coach`): exact aim point from privileged state."""
 
     def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0,
-                 drift_hold_min: int = 1):
+                 drift_hold_min: int = 1, drift_cooldown: int | None = None):
         self.coach = controllers.Coach(drift=drift, noise_level=noise_level,
-                                       drift_hold=drift_hold, drift_hold_min=drift_hold_min)
+                                       drift_hold=drift_hold, drift_hold_min=drift_hold_min,
+                                       drift_cooldown=drift_cooldown)
         self.name = "coach"
 
     def reset(self, seed, target_return=None):

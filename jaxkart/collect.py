@@ -48,6 +48,7 @@ class EpisodeSpec:
     steer_scale_min: float = 1.0  # exploration: the learner's steer times U(this, 1) per episode
     drift_hold: int = 0  # coach only: exploration, its drifts held U{1..this} steps (0: none)
     drift_hold_min: int = 1  # coach only: the shortest hold drawn, U{this..drift_hold}
+    drift_cooldown: int = -1  # coach only: a fixed cooldown after each hold (-1: U{0..20})
     drift_sample: bool = False  # dt learner: drift with its predicted probability (seeded)
     hold_steps: int = 0  # dt learner: the drift macro, each drift it starts held this long
     cooldown_steps: int = 0  # dt learner, with hold_steps: then no drift for this many steps
@@ -62,7 +63,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
     A group is dict(controller="coach", drift=..., noise_level=..., episodes=N) (optional
     drift_hold=30: exploration of how long the coach holds a drift, controllers.Coach, and
-    drift_hold_min=10: the shortest hold drawn),
+    drift_hold_min=10: the shortest hold drawn, drift_cooldown=6: a fixed cooldown),
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
@@ -128,8 +129,13 @@ def expand_schedule(config) -> list[EpisodeSpec]:
             if not 1 <= extra["drift_hold_min"] <= extra["drift_hold"]:
                 raise ValueError(f"drift_hold_min must be in [1, drift_hold="
                                  f"{extra['drift_hold']}], not {extra['drift_hold_min']}")
-        elif "drift_hold_min" in group:
-            raise ValueError("drift_hold_min applies to coach groups with drift_hold=N only")
+            extra["drift_cooldown"] = int(group.get("drift_cooldown", -1))
+            if extra["drift_cooldown"] < -1:
+                raise ValueError(f"drift_cooldown must be >= 0 (or -1: drawn) in a drift_hold "
+                                 f"group, not {extra['drift_cooldown']}")
+        elif "drift_hold_min" in group or "drift_cooldown" in group:
+            raise ValueError("drift_hold_min and drift_cooldown apply to coach groups with "
+                             "drift_hold=N only")
         targets = list(group.get("target_returns", [])) or [None]
         if group.get("target_per_metre"):
             length = track_length(config.track) if length is None else length
@@ -150,7 +156,7 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
                             "steer_noise", "steer_scale_min", "drift_hold", "drift_hold_min",
-                            "drift_sample", "hold_steps", "cooldown_steps")}
+                            "drift_cooldown", "drift_sample", "hold_steps", "cooldown_steps")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -198,7 +204,9 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
     if spec.controller == "coach":
         return actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level,
                                  drift_hold=spec.drift_hold,
-                                 drift_hold_min=spec.drift_hold_min)
+                                 drift_hold_min=spec.drift_hold_min,
+                                 drift_cooldown=(None if spec.drift_cooldown < 0
+                                                 else spec.drift_cooldown))
     coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
     learner = _learner(spec.learner, spec.drift_sample, (spec.hold_steps, spec.cooldown_steps))
     if spec.steer_noise > 0 or spec.steer_scale_min < 1:
@@ -342,6 +350,8 @@ def _episode_mismatch(meta: dict, spec: EpisodeSpec | None, race: dict) -> str |
             expected["drift_hold"] = spec.drift_hold
         if spec.drift_hold_min != 1:
             expected["drift_hold_min"] = spec.drift_hold_min
+        if spec.drift_cooldown >= 0:
+            expected["drift_cooldown"] = spec.drift_cooldown
     if spec.controller == "learner":
         expected.update(learner=spec.learner, round=spec.round)
     for key, value in expected.items():

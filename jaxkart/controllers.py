@@ -100,20 +100,26 @@ class Coach:
         generator, drawn from the seed: the aim and speed noise of a seed is the same with or
         without it.
       drift_hold_min: the shortest hold drawn, H ~ U{drift_hold_min..drift_hold} (default 1).
+      drift_cooldown: a fixed C instead of U{0..DRIFT_COOLDOWN_MAX} (None: drawn). With
+        drift_hold_min == drift_hold, every episode drives one macro (H, C).
     """
 
     name = "coach"
 
     def __init__(self, drift: bool = True, noise_level: float = 0.0, drift_hold: int = 0,
-                 drift_hold_min: int = 1):
+                 drift_hold_min: int = 1, drift_cooldown: int | None = None):
         if int(drift_hold) < 0 or (drift_hold and not drift):
             raise ValueError(f"drift_hold must be >= 0, and 0 for a coach that never drifts, "
                              f"not {drift_hold} (drift={drift})")
         if drift_hold and not 1 <= int(drift_hold_min) <= int(drift_hold):
             raise ValueError(f"drift_hold_min must be in [1, drift_hold={drift_hold}], not "
                              f"{drift_hold_min}")
+        if drift_cooldown is not None and (not drift_hold or int(drift_cooldown) < 0):
+            raise ValueError(f"drift_cooldown must be >= 0, and needs drift_hold > 0, not "
+                             f"{drift_cooldown} (drift_hold={drift_hold})")
         self.drift, self.noise_level = bool(drift), float(noise_level)
         self.drift_hold, self.drift_hold_min = int(drift_hold), int(drift_hold_min)
+        self.drift_cooldown = None if drift_cooldown is None else int(drift_cooldown)
         self.noise = np.zeros(2)
         self.rng = np.random.default_rng(0)
         self.hold = DriftHold(1, 0)  # drawn in reset() when drift_hold > 0
@@ -138,9 +144,10 @@ class Coach:
         self.noise = self.rng.uniform(0, 1) ** 2 * np.asarray(NOISE_SCALE) * self.noise_level
         if self.drift_hold:
             hold_rng = np.random.default_rng([0 if seed is None else int(seed), 0xD81F7])
-            self.hold = DriftHold(int(hold_rng.integers(self.drift_hold_min,
-                                                        self.drift_hold + 1)),
-                                  int(hold_rng.integers(0, DRIFT_COOLDOWN_MAX + 1)))
+            hold = int(hold_rng.integers(self.drift_hold_min, self.drift_hold + 1))
+            cooldown = int(hold_rng.integers(0, DRIFT_COOLDOWN_MAX + 1))
+            self.hold = DriftHold(hold, cooldown if self.drift_cooldown is None
+                                  else self.drift_cooldown)
         self.hold.reset()
 
     def act(self, obs: dict, info: dict) -> dict:
@@ -158,6 +165,8 @@ class Coach:
         if self.drift_hold:
             if self.drift_hold_min != 1:
                 out["drift_hold_min"] = self.drift_hold_min
+            if self.drift_cooldown is not None:
+                out["drift_cooldown"] = self.drift_cooldown
             out.update(drift_hold=self.drift_hold, hold_steps=self.hold_steps,
                        cooldown_steps=self.cooldown_steps, drift_holds=self.holds)
         return out

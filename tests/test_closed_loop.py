@@ -317,6 +317,14 @@ def test_schedule_drift_hold_reaches_the_coach_and_its_record():
         holds.append(coach.hold_steps)
         assert coach.describe()["drift_hold_min"] == 10
     assert min(holds) >= 10 and max(holds) <= 24 and len(set(holds)) > 5
+    Config.schedule = [dict(controller="coach", drift=True, drift_hold=16, drift_hold_min=16,
+                            drift_cooldown=6, episodes=1)]
+    [macro] = collect.expand_schedule(Config)
+    assert collect.spec_record(macro)["drift_cooldown"] == 6
+    assert "drift_cooldown" not in collect.spec_record(focused[0])  # drawn: the default
+    coach = collect.make_actor(macro, difficulty=0).coach
+    coach.reset(macro.seed)
+    assert (coach.hold_steps, coach.cooldown_steps) == (16, 6)
     assert "drift_hold_min=1" in collect._episode_mismatch(
         dict(meta, drift_hold=24, noise_level=0.0, drift_hold_min=1), focused[0], {})
     for bad in (dict(controller="coach", drift=False, drift_hold=10, episodes=1),
@@ -324,7 +332,10 @@ def test_schedule_drift_hold_reaches_the_coach_and_its_record():
                 dict(controller="coach", drift=True, drift_hold=-2, episodes=1),
                 dict(controller="coach", drift=True, drift_hold=10, drift_hold_min=11,
                      episodes=1),
-                dict(controller="coach", drift=True, drift_hold_min=5, episodes=1)):
+                dict(controller="coach", drift=True, drift_hold_min=5, episodes=1),
+                dict(controller="coach", drift=True, drift_cooldown=5, episodes=1),
+                dict(controller="coach", drift=True, drift_hold=9, drift_cooldown=-3,
+                     episodes=1)):
         Config.schedule = [bad]
         with pytest.raises(ValueError, match="drift_hold"):
             collect.expand_schedule(Config)

@@ -290,3 +290,23 @@ def test_drift_hold_is_refused_without_drift_or_below_zero():
         Coach(drift=False, drift_hold=10)
     with pytest.raises(ValueError, match="drift_hold"):
         Coach(drift=True, drift_hold=-1)
+
+
+def test_drift_hold_with_a_fixed_cooldown_drives_one_macro_and_keeps_the_hold_draw():
+    aims = [0.3] * 120  # the heuristic wants to drift all the time
+    coach = Coach(drift=True, drift_hold=16, drift_hold_min=16, drift_cooldown=6)
+    drifts = np.array([a["drift"] for a in _drift_run(coach, 4, aims)])
+    starts = np.flatnonzero(np.diff(np.concatenate([[0], drifts])) == 1)
+    ends = np.flatnonzero(np.diff(np.concatenate([drifts, [0]])) == -1)
+    assert set((ends - starts + 1)[:-1]) == {16} and set(starts[1:] - ends[:-1] - 1) == {6}
+    assert coach.describe()["drift_cooldown"] == 6 and coach.cooldown_steps == 6
+    # A fixed cooldown leaves the hold drawn from the seed as it was.
+    for seed in range(10):
+        free, fixed = Coach(drift=True, drift_hold=30), Coach(drift=True, drift_hold=30,
+                                                              drift_cooldown=3)
+        free.reset(seed)
+        fixed.reset(seed)
+        assert free.hold_steps == fixed.hold_steps and fixed.cooldown_steps == 3
+    for bad in (dict(drift_hold=0, drift_cooldown=3), dict(drift_hold=10, drift_cooldown=-2)):
+        with pytest.raises(ValueError, match="drift_cooldown"):
+            Coach(drift=True, **bad)

@@ -116,6 +116,12 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
                 f"data/closed_loop/{lane}_r{r}{suffix}" for r in range(1, n + 1)]
             workdirs.add(stages[f"{family}_macro{n}{suffix}"]["workdir"])
     assert len(workdirs) == 2 * len(stages_module.MACRO_SEEDS) * stages_module.MACRO_ROUNDS
+    fixed = load_config(stages["drift_macro_fixed"]["config"])
+    assert fixed.init_from == stages["drift_macro"]["workdir"]
+    assert fixed.data.store == "data/lighthouse_hold_macro"
+    macro_data = collect.expand_schedule(load_config(stages["collect_hold_macro"]["config"]))
+    assert {(s.drift_hold, s.drift_hold_min, s.drift_cooldown) for s in macro_data} == {
+        (dt.MACRO[0], dt.MACRO[0], dt.MACRO[1])}
     for bad in ("drift_macro_expert", "drift_macroX", "full_macro2x_s1"):
         with pytest.raises(ValueError, match="unknown DT stage"):
             load_config(f"configs/lighthouse/dt.py:{bad}")

@@ -15,4 +15,6 @@ def stages():
         for seed in s.MACRO_SEEDS:
             out += [stage for stage in s.macro_lane(seed, family=family)
                     if stage["name"] not in {x["name"] for x in out}]
+        if family == "drift":
+            out += s.macro_fixed_stages()
     return out

@@ -57,6 +57,9 @@ the best tenth counting three times. "drift_macroN_expert": the same with the co
 the rollouts' targets (DAgger's way; the context keeps the executed actions): its steer, and its
 own drift decision without the hold, meant to teach where a drift starts (measured in round 1:
 3 of 20 laps finished, though it drifts no more often than before).
+"drift_macro_fixed": 600 more steps from drift_macro on the coach's laps driven with the macro
+itself (configs/collect_hold_macro.py: every drift held 16 steps, then 6 without), the best
+tenth counting three times: the data then shows the DT the one style it drives with.
 "full_macro[N][_sS]": the same for the FullModel (its acceleration learned as well; the
 rollouts of its rounds: dagger_collect.py:ftmN).
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
@@ -187,6 +190,9 @@ def get_config(arg="drift_k60"):
         return paths.set_fields(config, data__store=_stores("dth", n, [paths.HOLD]),
                                 init_from=hold_workdir(n - 1), data__upweight_fraction=0.1,
                                 data__upweight=3)
+    if arg == "drift_macro_fixed":
+        return paths.set_fields(config, data__store=paths.HOLD_MACRO, init_from=macro_workdir(0),
+                                train__steps=600, data__upweight_fraction=0.1, data__upweight=3)
     if arg.startswith(("drift_macro", "full_macro")):
         family = arg.split("_")[0]
         name, seed = _seeded(arg)

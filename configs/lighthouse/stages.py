@@ -138,6 +138,22 @@ def macro_lane(seed: int = 0, rounds: int = MACRO_ROUNDS, family: str = "drift")
     return out
 
 
+def macro_fixed_row() -> str:
+    hold, cooldown = dt.MACRO
+    return (f"DriftModel_r0_macro_fixed=dt:{paths.CLOSED}/drift_macro_fixed"
+            f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
+
+
+def macro_fixed_stages():
+    """The coach's laps with the macro itself (configs/collect_hold_macro.py), and drift_macro
+    trained on them (dt.py:drift_macro_fixed)."""
+    return [dict(name="collect_hold_macro", run="collect", config="configs/collect_hold_macro.py"),
+            dict(name="drift_macro_fixed", run="train",
+                 config="configs/lighthouse/dt.py:drift_macro_fixed",
+                 workdir=f"{paths.CLOSED}/drift_macro_fixed"),
+            evaluation("eval_macro_fixed", [macro_fixed_row()])]
+
+
 def macro_expert_row() -> str:
     hold, cooldown = dt.MACRO
     return (f"DriftModel_r1_macro_expert=dt:{dt.macro_workdir(1)}_expert"
@@ -179,7 +195,8 @@ def report():
                       + explore_rows(EXPLORE_ROUNDS) + nodrift_rows(NODRIFT_ROUNDS)
                       + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows(HOLD_ROUNDS)
                       + [r for family in ("drift", "full") for seed in MACRO_SEEDS
-                         for r in macro_rows(MACRO_ROUNDS, seed, family)] + [macro_expert_row()])
+                         for r in macro_rows(MACRO_ROUNDS, seed, family)]
+                      + [macro_expert_row(), macro_fixed_row()])
 
 
 def planner_lane():
