@@ -10,16 +10,12 @@ Online-DT rounds for the DriftModel and the NoDriftModel. The lanes can also run
 on two cores: planner_dagger.py, dt_online.py, dt_explore.py and nodrift_explore.py.
 """
 
+from configs.lighthouse import drift_macro
 from configs.lighthouse import stages as s
 
 
 def stages():
     return (s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane()
             + s.nodrift_explore_lane() + s.nodrift_explore_lane(bc=True) + s.hold_lane()
-            + [x for x in _macro() if x["name"] != "collect_drift_hold"] + [s.report()])
-
-
-def _macro():
-    from configs.lighthouse import drift_macro
-
-    return drift_macro.stages()
+            + [x for x in drift_macro.stages() if x["name"] != "collect_drift_hold"]
+            + [s.report()])

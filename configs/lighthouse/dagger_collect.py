@@ -73,7 +73,7 @@ def get_config(arg="planner1"):
     }
     if arg.startswith(("dtm", "ftm")):
         family = {"dtm": "drift", "ftm": "full"}[arg[:3]]
-        name, seed = dt._seeded(arg)
+        name, seed = dt.seeded(arg)
         n = int(name[3:]) if name[3:].isdigit() else 0
         if n < 1:
             raise ValueError(f"unknown closed-loop collection {arg!r}: dtmN[_sS] or "

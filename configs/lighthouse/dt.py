@@ -111,7 +111,7 @@ def macro_workdir(round_: int, seed: int = 0, family: str = "drift") -> str:
             + (f"_s{seed}" if seed else ""))
 
 
-def _seeded(arg: str) -> tuple[str, int]:
+def seeded(arg: str) -> tuple[str, int]:
     """"drift_macro2_s1" -> ("drift_macro2", 1); no "_sS": seed 0."""
     name, sep, seed = arg.rpartition("_s")
     return (name, int(seed)) if sep and seed.isdigit() else (arg, 0)
@@ -195,7 +195,7 @@ def get_config(arg="drift_k60"):
                                 train__steps=600, data__upweight_fraction=0.1, data__upweight=3)
     if arg.startswith(("drift_macro", "full_macro")):
         family = arg.split("_")[0]
-        name, seed = _seeded(arg)
+        name, seed = seeded(arg)
         expert = name.endswith("_expert")
         rest = name.removesuffix("_expert")[len(f"{family}_macro"):]
         if (rest and not rest.isdigit()) or (expert and not rest):
