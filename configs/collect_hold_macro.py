@@ -9,8 +9,9 @@ one the DT drives with. Race seeds 27_000 + i (no evaluation uses them).
 """
 
 from configs import collect_drift_hold, collect_small
+from jaxkart import controllers
 
-HOLD, COOLDOWN = 16, 6  # configs/lighthouse/dt.py's MACRO
+HOLD, COOLDOWN = controllers.DRIFT_MACRO  # configs/lighthouse/dt.py's MACRO
 
 
 def get_config():

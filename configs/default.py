@@ -58,6 +58,10 @@ def get_config(arg=None):
     # `advantage_horizon` metres (segment-level self-imitation; 0: every step weighs 1)
     config.data.advantage_beta = 2.0  # steps: the temperature of those weights
     config.data.advantage_max_weight = 20.0  # the largest weight (before the mean is scaled to 1)
+    config.data.drift_onset_weight = 0.0  # > 0: the drift loss as a drift macro's decision
+    # (controllers.DriftHold): on an episode whose coach held its drifts (meta hold_steps,
+    # cooldown_steps), the steps its hold and cooldown dictated weigh 0, each drift onset this
+    # much, the other steps 1 (input_pipeline.drift_decision_weights; 0: every step weighs 1)
     config.data.shuffle_seed = 0  # seed of the training order (reshuffled every epoch)
     config.data.window = "sliding"  # "episode": whole episodes padded to model.context_length;
     # "sliding": every K = model.context_length step window (the original DT's)

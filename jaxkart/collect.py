@@ -63,7 +63,9 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 
     A group is dict(controller="coach", drift=..., noise_level=..., episodes=N) (optional
     drift_hold=30: exploration of how long the coach holds a drift, controllers.Coach, and
-    drift_hold_min=10: the shortest hold drawn, drift_cooldown=6: a fixed cooldown),
+    drift_hold_min=10: the shortest hold drawn, drift_cooldown=6: a fixed cooldown;
+    perturb_max_steps=15: the evaluation protocol's random start perturbation, drawn from the
+    episode's seed, before the coach takes over),
     dict(controller="ai", episodes=N), or a closed-loop group driven by a trained model:
     dict(controller="learner", learner="planner:<workdir>" or "dt:<workdir>", beta=0.5,
     drift=True, target_returns=[...] (dt: cycled over the group's episodes; or
@@ -136,6 +138,14 @@ def expand_schedule(config) -> list[EpisodeSpec]:
         elif "drift_hold_min" in group or "drift_cooldown" in group:
             raise ValueError("drift_hold_min and drift_cooldown apply to coach groups with "
                              "drift_hold=N only")
+        if controller == "coach" and "perturb_max_steps" in group:
+            extra["perturb_max_steps"] = int(group["perturb_max_steps"])
+            if extra["perturb_max_steps"] < 0:
+                raise ValueError(f"perturb_max_steps must be >= 0 (0: no start perturbation), "
+                                 f"not {extra['perturb_max_steps']}")
+        elif controller == "ai" and "perturb_max_steps" in group:
+            raise ValueError("perturb_max_steps applies to coach and learner groups: the game's "
+                             "AI takes no action, so it cannot be perturbed")
         targets = list(group.get("target_returns", [])) or [None]
         if group.get("target_per_metre"):
             length = track_length(config.track) if length is None else length
@@ -261,6 +271,8 @@ def episode_meta(actor, result, spec: EpisodeSpec, settings: dict) -> dict:
                            expert_share=float(np.mean(result.arrays["expert_acted"])))
         if spec.target_return is not None:
             description["target_return"] = spec.target_return
+        description["perturb_steps"] = record["perturb_steps"]
+    elif spec.perturb_max_steps > 0:
         description["perturb_steps"] = record["perturb_steps"]
     meta = dict(description, seed=spec.seed, index=spec.index, **settings,
                 finished=record["finished"], rescues=record["rescues"],

@@ -42,6 +42,9 @@ def coach_action(aim: np.ndarray, speed: float, drift: bool = True) -> dict:
 
 
 DRIFT_COOLDOWN_MAX = 20  # drift-hold exploration: steps without drift after a held one, U{0..20}
+# The drift macro the DTs drive with (and the coach of configs/collect_hold_macro*.py): each drift
+# started is held this many steps, then none for that many (DriftHold).
+DRIFT_MACRO = (16, 6)
 
 
 class DriftHold:

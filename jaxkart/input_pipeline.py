@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -250,8 +251,12 @@ class SequenceSource(_LazyEpisodes):
                  length: int, pad_side: str = "right",
                  embeddings: Mapping[str, np.ndarray] | str | None = None,
                  action_labels: str = "executed",
-                 weights: Mapping[str, np.ndarray] | None = None):
+                 weights: Mapping[str, np.ndarray] | None = None,
+                 drift_onset_weight: float = 0.0):
         super().__init__(episodes)
+        if not (drift_onset_weight >= 0 and math.isfinite(drift_onset_weight)):
+            raise DataError(f"data.drift_onset_weight must be >= 0 (0: off), not "
+                            f"{drift_onset_weight!r}")
         if pad_side not in ("left", "right"):
             raise DataError(f"data.pad_side must be left or right, not {pad_side!r}")
         if action_labels not in ACTION_LABELS:
@@ -263,11 +268,14 @@ class SequenceSource(_LazyEpisodes):
         self.embeddings = embeddings
         self.action_labels = action_labels
         self.weights = weights
+        self.drift_onset_weight = float(drift_onset_weight)
+        self._drift_weights: dict[int, np.ndarray] = {}
 
     def __getstate__(self):
         return {"episodes": self.episodes, "windows": self.windows, "length": self.length,
                 "pad_side": self.pad_side, "embeddings": self.embeddings,
-                "action_labels": self.action_labels, "weights": self.weights}
+                "action_labels": self.action_labels, "weights": self.weights,
+                "drift_onset_weight": self.drift_onset_weight}
 
     def __setstate__(self, state):
         self.__init__(**state)
@@ -312,7 +320,40 @@ class SequenceSource(_LazyEpisodes):
         if self.action_labels != "executed":
             example["target_actions"] = padded(
                 target_actions(episode, start, stop, self.action_labels), np.float32)
+        if self.drift_onset_weight > 0:
+            if index not in self._drift_weights:
+                meta = episode.meta
+                self._drift_weights[index] = drift_decision_weights(
+                    np.asarray(episode.array("actions")[:, 2]), int(meta.get("hold_steps", 0)),
+                    int(meta.get("cooldown_steps", 0)), self.drift_onset_weight)
+            example["drift_weights"] = padded(self._drift_weights[index][start:stop],
+                                              np.float32)
         return example
+
+
+def drift_decision_weights(drift: np.ndarray, hold_steps: int, cooldown_steps: int,
+                           onset_weight: float) -> np.ndarray:
+    """Per-step weights float32 [T] of the drift loss, for a DT that drives with a drift macro
+    (controllers.DriftHold): there its drift output only decides whether a drift starts, at the
+    steps no hold or cooldown dictates.
+
+    drift: the executed drift flags [T] of an episode whose coach held each drift it started
+    for hold_steps steps, then allowed none for cooldown_steps. Each onset (a drift at a free
+    step) weighs onset_weight, the steps of its hold and cooldown after it weigh 0, every other
+    step 1. hold_steps == 0 (the coach's own drifts, no macro): every step weighs 1.
+    """
+    weights = np.ones(len(drift), np.float32)
+    if hold_steps <= 0:
+        return weights
+    t = 0
+    while t < len(drift):
+        if drift[t] > 0.5:
+            weights[t] = onset_weight
+            weights[t + 1:t + hold_steps + cooldown_steps] = 0.0
+            t += hold_steps + cooldown_steps
+        else:
+            t += 1
+    return weights
 
 
 def target_actions(episode: episode_store.Episode, start: int, stop: int,
@@ -549,7 +590,7 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")
     make = lambda episodes, windows, weights=None: SequenceSource(  # noqa: E731
         episodes, windows, length, config.data.pad_side, embeddings, config.data.action_labels,
-        weights)
+        weights, config.data.get("drift_onset_weight", 0.0))
     weights = None
     if config.data.advantage_horizon > 0:  # training steps only: validation stays unweighted
         weights = advantage_weights(train_episodes, config.data.advantage_horizon,

@@ -21,10 +21,11 @@ from collections import defaultdict
 from pathlib import Path
 
 from jaxkart import dataset_stats, fileio
+from jaxkart.evaluation.report import REFERENCE_STYLES
 
 ROW = re.compile(r"^(?P<family>[A-Za-z]+)_r(?P<round>\d+)(?:_(?P<variant>\w+))?$")
 LOG_LINE = re.compile(r"^== (?P<stage>\S+): exit (?P<code>-?\d+) after (?P<seconds>\d+) s$")
-REFERENCES = ("coach", "coach_drift", "ai")
+REFERENCES = ("coach", "coach_drift", "coach_macro", "ai")
 
 
 def rounds_by_family(table: list[dict]) -> dict[str, list[tuple[int, dict]]]:
@@ -77,9 +78,8 @@ def plot(families, references: dict[str, dict], path: Path) -> None:
         rounds = [r for r, _ in rows]
         ax_steps.plot(rounds, [row["steps"]["median"] for _, row in rows], "o-", label=key)
         ax_finish.plot(rounds, [row["finish_rate"] for _, row in rows], "o-", label=key)
-    styles = {"coach": "tab:green", "coach_drift": "tab:olive", "ai": "tab:red"}
     for name, row in references.items():
-        ax_steps.axhline(row["steps"]["median"], color=styles[name], linestyle="--",
+        ax_steps.axhline(row["steps"]["median"], color=REFERENCE_STYLES[name], linestyle="--",
                          linewidth=1, label=f"{name} {row['steps']['median']:g}")
     ax_steps.set_xlabel("round")
     ax_steps.set_ylabel("median steps per lap (20 runs; 850 = not finished)")

@@ -45,7 +45,8 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     """Masked sums of the per-step losses of the predicted actions, and the number of steps.
 
     outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T], and
-    optionally batch["loss_weights"] [B, T] (then the count is the sum of the weights).
+    optionally batch["loss_weights"] [B, T] (then the count is the sum of the weights) and
+    batch["drift_weights"] [B, T] (the drift loss's own, data.drift_onset_weight).
     MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
     """
     mask = batch["mask"].astype(bool)
@@ -62,8 +63,13 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     # Per-step weights (data.advantage_horizon), else 1: a weighted mean over the real steps.
     weights = jnp.where(mask, batch.get("loss_weights", jnp.ones(mask.shape)).astype(jnp.float32),
                         0.0)
+    # The drift loss as a drift macro's decision (data.drift_onset_weight), else 1.
+    head_weights = {"drift": batch["drift_weights"].astype(jnp.float32)} if (
+        "drift_weights" in batch) else {}
     # where, not multiply: whatever the model computes under the mask (even inf) adds nothing.
-    sums = {name: jnp.sum(jnp.where(mask, weights * per_step[name](), 0.0)) for name in predict}
+    sums = {name: jnp.sum(jnp.where(mask, weights * head_weights.get(name, 1.0)
+                                    * per_step[name](), 0.0))
+            for name in predict}
     return sums, jnp.sum(weights)
 
 

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The paper's experiment's tables, plots and training curves, from its workdirs into
-# results/lighthouse (after `python -m jaxkart.experiment configs/lighthouse/paper.py`):
+# results/lighthouse (after `python -m jaxkart.experiment configs/lighthouse/paper.py`); its
+# evaluation's tables and plots into results/lighthouse/paper (results/lighthouse/summary.json
+# is the closed-loop experiment's final evaluation, docs/closed_loop.md):
 #
 #   bash scripts/paper_results.sh
 #   JAXKART_PY=echo bash scripts/paper_results.sh   # print the commands, touch nothing
@@ -15,8 +17,8 @@ NODRIFT=data/lighthouse_nodrift
 RESULTS=results/lighthouse
 
 x() { if [ "$PY" = echo ]; then echo "$*"; else "$@"; fi; }
-x mkdir -p "$RESULTS/videos"
-x cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/"
+x mkdir -p "$RESULTS/videos" "$RESULTS/paper"
+x cp "$R/eval/results.md" "$R/eval/runs.csv" "$R/eval/summary.json" "$R/eval/"*.png "$RESULTS/paper/"
 x cp "$R/eval/videos/DriftModel.mp4" "$R/eval/videos/DriftModel_k60.mp4" \
   "$R/eval/videos/DriftModel_k60_e2e_mix.mp4" "$R/eval/videos/DriftModel_k60_e2e_drifton.mp4" \
   "$R/eval/videos/coach.mp4" "$R/eval/videos/coach_drift.mp4" "$RESULTS/videos/" \
@@ -38,7 +40,7 @@ else
   mv "$RESULTS/datasets.md.tmp" "$RESULTS/datasets.md"
 fi
 # the paper's figure: its controllers and the best DTs of each session
-$PY scripts/plot_controllers.py "$R/eval/summary.json" --out "$RESULTS/median_steps_key.png" \
+$PY scripts/plot_controllers.py "$R/eval/summary.json" --out "$RESULTS/paper/median_steps_key.png" \
   --controllers "coach,coach_drift,ai,planner_steer,NoDriftModel,DriftModel,FullModel,BC,\
 BC_top25,DriftModel_k60,DriftModel_k60_e2e_mix,DriftModel_k60_e2e_drifton,\
 DriftModel_k60_e2e_drifton_s1"

@@ -401,6 +401,39 @@ def test_closed_loop_collection_with_a_dt_learner(tmp_path, dt_workdir):
 
 
 @pytest.mark.game
+def test_a_coach_group_can_start_from_the_protocols_perturbation(tmp_path):
+    """perturb_max_steps in a coach group: each episode starts with its seed's random steering
+    (jaxkart.evaluation.protocol.perturbation), recorded as executed and in the meta."""
+    from jaxkart.evaluation.protocol import perturbation
+
+    store = tmp_path / "start"
+    schedule = ("[dict(controller='coach', drift=True, noise_level=0.0, drift_hold=16, "
+                "drift_hold_min=16, drift_cooldown=6, perturb_max_steps=15, episodes=2)]")
+    proc = _collect(tmp_path, store, schedule, max_steps=90, base_seed=28_000)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    episodes = list(episode_store.EpisodeStore(store))
+    assert len(episodes) == 2
+    for episode in episodes:
+        steers = perturbation(episode.meta["seed"], 15)
+        n, start = episode.meta["perturb_steps"], None
+        assert n == len(steers) and episode.meta["drift_cooldown"] == 6
+        actions = np.asarray(episode.actions)
+        for t in range(len(actions) - n + 1):  # the perturbation: steer as drawn, full throttle
+            if np.allclose(actions[t:t + n, 0], steers) and (actions[t:t + n, 1] == 1).all():
+                start = t
+                break
+        assert start is not None and start > 20  # after the countdown
+    assert not np.array_equal(*(np.asarray(e.actions) for e in episodes))  # two starts
+    Config = type("Config", (), dict(base_seed=0, track="lighthouse", laps=1))
+    for bad, message in (
+            (dict(controller="coach", drift=True, perturb_max_steps=-1, episodes=1), ">= 0"),
+            (dict(controller="ai", perturb_max_steps=5, episodes=1), "cannot be perturbed")):
+        Config.schedule = [bad]
+        with pytest.raises(ValueError, match=message):
+            collect.expand_schedule(Config)
+
+
+@pytest.mark.game
 def test_episodes_are_bit_identical_whatever_process_collects_them(tmp_path):
     # Every race depends on its seed alone (frames included): episode 1 collected alone in a
     # fresh process equals episode 1 collected after episode 0 by the same worker.

@@ -232,6 +232,31 @@ def test_plan_jobs_plays_only_what_is_missing(tmp_path):
 # --- the real game --------------------------------------------------------------------------
 
 @pytest.mark.game
+def test_the_coach_with_the_drift_macro_holds_each_drift_16_steps(tmp_path):
+    """coach_macro: the drift coach with the DTs' macro (controllers.DRIFT_MACRO), perturbed
+    like every controller, its holds recorded."""
+    from jaxkart.controllers import DRIFT_MACRO
+
+    spec = parse_controller("coach_macro")
+    assert (spec.kind, spec.hold_steps, spec.cooldown_steps, spec.render) == (
+        "coach_macro", *DRIFT_MACRO, False)
+    assert spec.describe()["hold_steps"] == DRIFT_MACRO[0]
+    out = tmp_path / "eval"
+    run = evaluate_py("--controllers", "coach_drift,coach_macro", "--runs", 1, "--max_steps",
+                      300, "--out", out)
+    assert run.returncode == 0, run.stderr[-3000:]
+    for name in ("run_0000", "unperturbed"):
+        held = json.loads((out / "runs" / "coach_macro" / f"{name}.json").read_text())
+        plain = json.loads((out / "runs" / "coach_drift" / f"{name}.json").read_text())
+        assert (held["hold_steps"], held["cooldown_steps"]) == DRIFT_MACRO
+        assert held["drift_holds"] >= 2 and "drift_holds" not in plain
+        hold = DRIFT_MACRO[0]
+        assert hold * (held["drift_holds"] - 1) < held["drift_steps"] <= hold * held["drift_holds"]
+        assert held["perturbed"] is (name == "run_0000")
+        assert held["drift_steps"] > plain["drift_steps"]  # the heuristic lets go sooner
+
+
+@pytest.mark.game
 def test_short_evaluation_tables_plots_resumption(tmp_path):
     out = tmp_path / "eval"
     args = ["--controllers", "coach,coach_drift,ai", "--runs", 2, "--max_steps", 120,

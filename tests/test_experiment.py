@@ -18,7 +18,8 @@ ROOT = Path(__file__).parent.parent
 EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_dagger.py",
                "configs/lighthouse/dt_online.py", "configs/lighthouse/dt_explore.py",
                "configs/lighthouse/nodrift_explore.py", "configs/lighthouse/drift_hold.py",
-               "configs/lighthouse/drift_macro.py", "configs/lighthouse/paper.py"]
+               "configs/lighthouse/drift_macro.py", "configs/lighthouse/final.py",
+               "configs/lighthouse/paper.py"]
 
 
 def load_config(spec: str):
@@ -134,6 +135,62 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
     assert f"#hold={dt.MACRO[0]}#cooldown={dt.MACRO[1]}" in rows[2]
     assert rows[3].startswith("DriftModel_r1_macro_l2_s2=") and rows[3].endswith(
         f"#drift_threshold={stages_module.MACRO_THRESHOLD:g}")
+
+
+def test_the_macro_recipes_train_each_family_and_seed_alike():
+    """The other macro recipes' data and stores; DriftModel, FullModel and BC of each seed of
+    the final recipe: the same data, steps, start and seed; BC differs from the FullModel in
+    its return inputs only; the rows carry the names the issue's check reads, and drive with
+    the macro."""
+    from configs.lighthouse import dt
+
+    stages = {s["name"]: s for s in experiment.load_stages(ROOT / EXPERIMENTS[0])}
+    eval_seeds = set(range(1234, 1234 + 20))
+    for store in ("collect_hold_macro", "collect_hold_macro_start"):
+        data = collect.expand_schedule(load_config(stages[store]["config"]))
+        assert {(s.drift_hold, s.drift_hold_min, s.drift_cooldown) for s in data} == {
+            (dt.MACRO[0], dt.MACRO[0], dt.MACRO[1])}
+        assert not {s.seed for s in data} & eval_seeds
+    start = collect.expand_schedule(load_config(stages["collect_hold_macro_start"]["config"]))
+    assert {s.perturb_max_steps for s in start} == {15}
+    first = load_config(stages["drift_start_s0"]["config"])
+    assert first.data.store == "data/lighthouse_hold_macro,data/lighthouse_hold_macro_start"
+    assert first.data.drift_onset_weight == 0
+    onset = load_config(stages["drift_onset_s0"]["config"])
+    assert onset.data.store.split(",") == list(dt.RECIPES["onset"][0])
+    assert onset.data.drift_onset_weight == dt.ONSET_WEIGHT > 0
+    for recipe in dt.RECIPES:
+        assert f"DriftModel_{recipe}_s0=dt:runs/closed_loop/drift_{recipe}_s0#" in stages[
+            f"eval_drift_{recipe}_s0"]["args"][1]
+    # The final recipe: the macro lane's round 0, per family and seed.
+    configs = {}
+    for family in dt.FINAL_FAMILIES:
+        for seed in stages_module.FINAL_SEEDS:
+            name = f"{family}_macro" + (f"_s{seed}" if seed else "")
+            stage = stages[name]
+            assert stage["workdir"] == dt.final_workdir(family, seed)
+            config = configs[family, seed] = load_config(stage["config"])
+            assert config.seed == config.data.shuffle_seed == seed
+            assert config.init_from == "results/lighthouse/model" and config.train.steps == 2000
+            assert config.data.store == "data/lighthouse_hold,data/lighthouse_hold_focus"
+            assert config.data.action_labels == "executed"
+            controllers = stages[f"eval_{family}_final_s{seed}"]["args"][1].split(",")
+            row = controllers[-1]
+            assert row.startswith(f"{dt.FINAL_ROWS[family]}_final_s{seed}=dt:{stage['workdir']}#")
+            assert row.endswith(f"#hold={dt.MACRO[0]}#cooldown={dt.MACRO[1]}")
+            assert "coach_macro" in controllers and row in stages["eval_all"]["args"][1]
+    for seed in stages_module.FINAL_SEEDS:
+        drift, full, bc = (configs[f, seed] for f in dt.FINAL_FAMILIES)
+        assert drift.model.predict == ("steer", "drift") and drift.model.condition_on_return
+        assert full.model.predict == ("steer", "acceleration", "drift")
+        assert full.model.condition_on_return and not bc.model.condition_on_return
+        bc.model.condition_on_return = True
+        assert bc.to_dict() == full.to_dict()  # the control: nothing else differs
+    for bad in ("drift_onset_x", "bcx_onset", "full_start_s", "drift_final_s0", "bc_macro1"):
+        with pytest.raises(ValueError, match="unknown DT stage"):
+            load_config(f"configs/lighthouse/dt.py:{bad}")
+    # The soft-steering lane's names (drift_s<N>) are not a recipe's.
+    assert load_config("configs/lighthouse/dt.py:drift_s1").data.drift_onset_weight == 0
 
 
 def test_cli_lists_dry_runs_and_refuses_unknown_stages():

@@ -104,4 +104,6 @@ def test_results_dry_run_touches_nothing():
     assert proc.returncode == 0, proc.stderr
     assert {p: p.stat().st_mtime_ns for p in results.rglob("*")} == before
     assert "cp R/eval/results.md" in proc.stdout
+    # The paper's evaluation goes beside the final one (results/lighthouse/summary.json).
+    assert "R/eval/summary.json R/eval/*.png results/lighthouse/paper/" in proc.stdout
     assert "scripts/plot_controllers.py R/eval/summary.json" in proc.stdout

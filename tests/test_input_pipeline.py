@@ -385,3 +385,45 @@ def test_advantage_weighted_training_batches_carry_the_weights_and_validation_no
         assert np.array_equal(example["loss_weights"][example["mask"]], weights[key][start:stop])
         assert np.all(example["loss_weights"][~example["mask"]] == 0)
     assert "loss_weights" not in splits.val[0]
+
+
+def test_drift_decision_weights_keep_the_onsets_and_drop_what_the_macro_dictates():
+    drift = np.array([0, 1, 1, 1, 0, 0, 1, 1, 1, 0, 0, 0, 1, 0, 0], np.float32)
+    weights = input_pipeline.drift_decision_weights(drift, 3, 2, 5.0)
+    # Onsets at 1 (its hold 2-3, cooldown 4-5: 0), 6 (hold 7-8, cooldown 9-10) and 12 (the
+    # episode ends in its hold); every free step without a drift weighs 1.
+    np.testing.assert_array_equal(weights, [1, 5, 0, 0, 0, 0, 5, 0, 0, 0, 0, 1, 5, 0, 0])
+    # A drift in the cooldown's place would be a data error; the macro still dictates it.
+    np.testing.assert_array_equal(
+        input_pipeline.drift_decision_weights(np.array([1, 1, 1, 0, 1, 0]), 2, 2, 3.0),
+        [3, 0, 0, 0, 3, 0])
+    # No macro in the episode's meta: the coach's own drifts, every step weighs 1.
+    assert np.all(input_pipeline.drift_decision_weights(drift, 0, 0, 5.0) == 1)
+
+
+def test_drift_weights_reach_the_batches_from_each_episodes_own_macro(tmp_path):
+    rng = np.random.default_rng(0)
+    for i, (hold, cooldown) in enumerate([(3, 2), (0, 0)]):
+        steps = 12
+        actions = np.zeros((steps, 4), np.float32)
+        actions[[2, 3, 4, 8], 2] = 1.0  # held from step 2; a second drift at step 8
+        arrays = dict(images=rng.integers(0, 256, (steps, 8, 8, 3), dtype=np.uint8),
+                      velocity=np.zeros((steps, 3), np.float32),
+                      rotation=np.zeros((steps, 4), np.float32), actions=actions,
+                      rewards=np.ones(steps, np.float32), aim_points=np.zeros((steps, 2),
+                                                                              np.float32))
+        meta = dict(controller="coach", drift=True, noise_level=0.0, seed=i, track="t", laps=1,
+                    finished=True, rescues=0, hold_steps=hold, cooldown_steps=cooldown,
+                    **{"return": float(steps)})
+        episode_store.write_episode(tmp_path, episode_store.episode_name(i), arrays, meta)
+    episodes = input_pipeline.list_episodes(str(tmp_path))
+    windows = [(0, 0, 12), (1, 0, 12), (0, 6, 12)]
+    source = input_pipeline.SequenceSource(episodes, windows, 12, drift_onset_weight=4.0)
+    held, plain, late = (source[i] for i in range(3))
+    np.testing.assert_array_equal(held["drift_weights"],
+                                  [1, 1, 4, 0, 0, 0, 0, 1, 4, 0, 0, 0])
+    assert np.all(plain["drift_weights"] == 1)
+    np.testing.assert_array_equal(late["drift_weights"], [0, 1, 4, 0, 0, 0] + [0] * 6)
+    assert "drift_weights" not in input_pipeline.SequenceSource(episodes, windows, 12)[0]
+    with pytest.raises(input_pipeline.DataError, match="drift_onset_weight"):
+        input_pipeline.SequenceSource(episodes, windows, 12, drift_onset_weight=-1.0)

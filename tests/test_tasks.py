@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 import pytest
 from conftest import TINY_IMAGES, random_batch, tiny_config, tiny_dt_config, write_synthetic_store
 
@@ -307,6 +308,15 @@ def test_dt_loss_weights_make_a_weighted_mean_over_the_steps():
     sums, weight = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": only}, predict)
     steer = (float(outputs["steer"][1, 2]) - float(batch["actions"][1, 2, 0])) ** 2
     assert float(weight) == 3.0 and np.isclose(float(sums["steer"]) / 3.0, steer, rtol=1e-5)
+    # The drift loss's own weights (data.drift_onset_weight): the drift term only, the count
+    # unchanged.
+    drift_weights = jnp.asarray([[2.0, 0.0, 7.0], [1.0, 0.0, 0.0]])
+    weighted, weighted_count = tasks.dt_loss_sums(
+        outputs, {**batch, "drift_weights": drift_weights}, predict)
+    bce = np.asarray(optax.sigmoid_binary_cross_entropy(outputs["drift_logit"],
+                                                        batch["actions"][..., 2]))
+    assert float(weighted_count) == 5.0 and float(weighted["steer"]) == float(plain["steer"])
+    assert np.isclose(float(weighted["drift"]), 2 * bce[0, 0] + bce[1, 0], rtol=1e-5)
     # A weight under the mask adds nothing.
     masked = jnp.zeros((2, 3)).at[0, 2].set(5.0).at[0, 0].set(1.0)
     sums, weight = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": masked}, predict)

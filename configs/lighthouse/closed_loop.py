@@ -10,7 +10,7 @@ Online-DT rounds for the DriftModel and the NoDriftModel. The lanes can also run
 on two cores: planner_dagger.py, dt_online.py, dt_explore.py and nodrift_explore.py.
 """
 
-from configs.lighthouse import drift_macro
+from configs.lighthouse import drift_macro, final
 from configs.lighthouse import stages as s
 
 
@@ -18,4 +18,5 @@ def stages():
     return (s.base() + s.planner_lane() + s.dt_lane() + s.dt_explore_lane()
             + s.nodrift_explore_lane() + s.nodrift_explore_lane(bc=True) + s.hold_lane()
             + [x for x in drift_macro.stages() if x["name"] != "collect_drift_hold"]
+            + final.new_stages(drift_macro.stages())
             + [s.report()])

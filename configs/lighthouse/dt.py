@@ -60,14 +60,30 @@ own drift decision without the hold, meant to teach where a drift starts (measur
 "drift_macro_fixed": 600 more steps from drift_macro on the coach's laps driven with the macro
 itself (configs/collect_hold_macro.py: every drift held 16 steps, then 6 without), the best
 tenth counting three times: the data then shows the DT the one style it drives with.
+"<family>_<recipe>_sS" (family drift, full or bc; training seed S): the macro recipes
+(RECIPES). The shipped DriftModel trained 2000 more steps on drift-hold data, their executed
+actions and true returns-to-go, the best tenth by return counting three times; config.seed =
+data.shuffle_seed = S. "start": the coach's laps driven with the drift macro itself
+(configs/collect_hold_macro.py and collect_hold_macro_start.py, the same from the protocol's
+kind of perturbed start). "onset": all four hold sets, the drift loss as the macro's decision
+(data.drift_onset_weight: the steps a hold or cooldown dictated weigh 0, each onset
+ONSET_WEIGHT), so the random cooldowns of the first two sets no longer teach the DT to skip a
+drift. "full": the FullModel (its acceleration learned as well); "bc": its behaviour-cloning
+control, the same network, data, steps and seed with every return input zero
+(model.condition_on_return=False). All drive with the macro (dt.MACRO). Neither beat
+drift_macro (session 14, docs/closed_loop.md).
 "full_macro[N][_sS]": the same for the FullModel (its acceleration learned as well; the
-rollouts of its rounds: dagger_collect.py:ftmN).
+rollouts of its rounds: dagger_collect.py:ftmN). "bc_macro[_sS]": the FullModel's
+behaviour-cloning control, round 0 only: the same network, data, steps and seed with every
+return input zero (model.condition_on_return=False). Round 0 of the three is the final recipe
+(final_workdir; rows <DriftModel|FullModel|BC>_final_sS).
 "drift_top25": 800 more steps from drift_k60 on the best quarter of the coach's episodes by
 return (self-imitation of the fastest laps, returns-to-go kept).
 """
 
 from configs import drift, nodrift
 from configs.lighthouse import paths, planner
+from jaxkart import controllers
 
 DT = dict(model__frozen_encoder=True, data__window="sliding", model__context_length=20,
           data__batch_size=32, optim__learning_rate=3e-4, optim__warmup_steps=100,
@@ -98,7 +114,7 @@ def hold_workdir(round_: int) -> str:
     return HOLD_WORKDIR if round_ == 0 else f"{HOLD_WORKDIR}_r{round_}"
 
 
-MACRO = (16, 6)  # the drift macro the drift_macro models drive with: (hold, cooldown) steps
+MACRO = controllers.DRIFT_MACRO  # the drift macro the drift_macro models drive with: (hold, cooldown) steps
 
 
 MACRO_LANES = {"drift": "dtm", "full": "ftm"}  # the macro lanes' rollout stores, per family
@@ -109,6 +125,27 @@ def macro_workdir(round_: int, seed: int = 0, family: str = "drift") -> str:
     DriftModel; "full": the FullModel, its acceleration learned too)."""
     return (f"{paths.CLOSED}/{family}_macro" + (f"_r{round_}" if round_ else "")
             + (f"_s{seed}" if seed else ""))
+
+
+def final_workdir(family: str, seed: int) -> str:
+    """The final recipe's model of a family (FINAL_FAMILIES) and training seed: the macro
+    lane's round 0 (drift_macro, full_macro, bc_macro [_sS])."""
+    return macro_workdir(0, seed, family)
+
+
+FINAL_FAMILIES = ("drift", "full", "bc")  # the recipes' models: DriftModel, FullModel, BC
+FINAL_ROWS = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
+ONSET_WEIGHT = 5.0  # data.drift_onset_weight of the "onset" recipe
+# The macro recipes (stage <family>_<recipe>_sS): the stores, the drift onset weight (0: off).
+RECIPES = {
+    "start": ((paths.HOLD_MACRO, paths.HOLD_START), 0.0),
+    "onset": ((paths.HOLD, paths.HOLD_FOCUS, paths.HOLD_MACRO, paths.HOLD_START), ONSET_WEIGHT),
+}
+
+
+def recipe_workdir(family: str, recipe: str, seed: int) -> str:
+    """A macro recipe's model of a family (FINAL_FAMILIES) and training seed."""
+    return f"{paths.CLOSED}/{family}_{recipe}_s{seed}"
 
 
 def seeded(arg: str) -> tuple[str, int]:
@@ -158,6 +195,23 @@ def get_config(arg="drift_k60"):
                                 data__upweight_fraction=0.1, data__upweight=3)
     config = paths.set_fields(drift.get_config(), data__store=f"{paths.PAPER},{paths.NODRIFT}",
                               **dict(DT, model__context_length=60))
+    family, _, rest = arg.partition("_")
+    recipe = seeded(rest)[0]
+    if family in FINAL_FAMILIES and recipe in RECIPES:
+        name, seed = seeded(arg)
+        if name != f"{family}_{recipe}":
+            raise ValueError(f"unknown DT stage {arg!r}: <drift|full|bc>_<recipe>[_sS], "
+                             f"recipe one of {', '.join(RECIPES)}")
+        stores, onset_weight = RECIPES[recipe]
+        config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
+                                  data__store=",".join(stores), init_from=SHIPPED,
+                                  train__steps=2000, data__upweight_fraction=0.1,
+                                  data__upweight=3, data__drift_onset_weight=onset_weight)
+        if family in ("full", "bc"):  # the FullModel: its acceleration learned too
+            config.model.predict = ("steer", "acceleration", "drift")
+        if family == "bc":
+            config.model.condition_on_return = False
+        return config
     if arg == "drift_k60":
         return paths.set_fields(config, init_from=f"{paths.RUNS}/nodrift", train__steps=3000)
     if arg.startswith("drift_x"):
@@ -193,19 +247,21 @@ def get_config(arg="drift_k60"):
     if arg == "drift_macro_fixed":
         return paths.set_fields(config, data__store=paths.HOLD_MACRO, init_from=macro_workdir(0),
                                 train__steps=600, data__upweight_fraction=0.1, data__upweight=3)
-    if arg.startswith(("drift_macro", "full_macro")):
+    if arg.startswith(("drift_macro", "full_macro", "bc_macro")):
         family = arg.split("_")[0]
         name, seed = seeded(arg)
         expert = name.endswith("_expert")
         rest = name.removesuffix("_expert")[len(f"{family}_macro"):]
-        if (rest and not rest.isdigit()) or (expert and not rest):
-            raise ValueError(f"unknown DT stage {arg!r}: drift_macro[N[_expert]][_sS] or "
-                             f"full_macro[N[_expert]][_sS]")
+        if (rest and not rest.isdigit()) or (expert and not rest) or (family == "bc" and rest):
+            raise ValueError(f"unknown DT stage {arg!r}: drift_macro[N[_expert]][_sS], "
+                             f"full_macro[N[_expert]][_sS] or bc_macro[_sS]")
         n = int(rest or 0)
         config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
                                   data__upweight_fraction=0.1, data__upweight=3)
-        if family == "full":  # the FullModel: its acceleration learned too
+        if family in ("full", "bc"):  # the FullModel: its acceleration learned too
             config.model.predict = ("steer", "acceleration", "drift")
+        if family == "bc":  # its behaviour-cloning control: every return input zero
+            config.model.condition_on_return = False
         if n == 0:
             return paths.set_fields(config, data__store=f"{paths.HOLD},{paths.HOLD_FOCUS}",
                                     init_from=SHIPPED, train__steps=2000)
@@ -225,5 +281,6 @@ def get_config(arg="drift_k60"):
                                 init_from=workdir(n - 1, labels), data__action_labels=labels)
     raise ValueError(f"unknown DT stage {arg!r}: nodrift, drift_k60, drift_rN[_expert], "
                      "drift_xN[_steer], drift_sN, drift_awN, drift_top25, "
-                     "drift_hold[_hidden|N], drift_macro[N][_sS], full_macro[N][_sS], nodrift_xN, "
+                     "drift_hold[_hidden|N], drift_macro[N][_sS], full_macro[N][_sS], bc_macro[_sS], "
+                     "<drift|full|bc>_<start|onset>[_sS], nodrift_xN, "
                      "nodrift_bc_xN")

@@ -5,6 +5,7 @@ NODRIFT = "data/lighthouse_nodrift"  # configs/collect_nodrift.py: 150 no-drift 
 HOLD = "data/lighthouse_hold"  # configs/collect_drift_hold.py: 150 drift-hold episodes
 HOLD_FOCUS = "data/lighthouse_hold_focus"  # configs/collect_hold_focus.py: holds of 10-24 steps
 HOLD_MACRO = "data/lighthouse_hold_macro"  # configs/collect_hold_macro.py: the macro (16, 6)
+HOLD_START = "data/lighthouse_hold_macro_start"  # configs/collect_hold_macro_start.py: the macro, perturbed starts
 RUNS = "runs/paper"  # the base models (the same workdirs as configs/lighthouse/paper.py)
 CLOSED = "runs/closed_loop"  # the closed-loop rounds' models and their evaluation
 DAGGER_DATA = "data/closed_loop"  # the closed-loop rounds' episodes, one store per round

@@ -160,6 +160,70 @@ def macro_expert_row() -> str:
             f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
 
 
+FINAL_SEEDS = (0, 1, 2)
+
+
+def recipe_row(family: str, recipe: str, seed: int, name: str | None = None) -> str:
+    """A macro recipe's row (dt.RECIPES) of a family (dt.FINAL_FAMILIES) and training seed:
+    <DriftModel|FullModel|BC>_<name or recipe>_s<S>, driving with the drift macro at the
+    drift-hold target."""
+    hold, cooldown = dt.MACRO
+    return (f"{dt.FINAL_ROWS[family]}_{name or recipe}_s{seed}="
+            f"dt:{dt.recipe_workdir(family, recipe, seed)}"
+            f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
+
+
+def final_row(family: str, seed: int) -> str:
+    """The final rows the issue names, <DriftModel|FullModel|BC>_final_sS: the macro lane's
+    round 0 (dt.final_workdir), driving with the drift macro at the drift-hold target."""
+    hold, cooldown = dt.MACRO
+    return (f"{dt.FINAL_ROWS[family]}_final_s{seed}=dt:{dt.final_workdir(family, seed)}"
+            f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
+
+
+def recipe_lane():
+    """Two other macro recipes (dt.py:<family>_<recipe>_sS), measured on the DriftModel of
+    seed 0: the coach's laps driven with the drift macro (configs/collect_hold_macro.py, and
+    from perturbed starts: collect_hold_macro_start.py), and ("onset") all four hold sets with
+    the drift loss as the macro's decision; each beside the coach with the macro itself
+    (coach_macro, a reference line)."""
+    out = [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
+           dict(name="collect_hold_focus", run="collect", config="configs/collect_hold_focus.py"),
+           dict(name="collect_hold_macro", run="collect", config="configs/collect_hold_macro.py"),
+           dict(name="collect_hold_macro_start", run="collect",
+                config="configs/collect_hold_macro_start.py")]
+    for recipe in dt.RECIPES:
+        out += [dict(name=f"drift_{recipe}_s0", run="train",
+                     config=f"configs/lighthouse/dt.py:drift_{recipe}_s0",
+                     workdir=dt.recipe_workdir("drift", recipe, 0)),
+                evaluation(f"eval_drift_{recipe}_s0",
+                           ["coach_macro", recipe_row("drift", recipe, 0)])]
+    return out
+
+
+def final_lane(seeds=FINAL_SEEDS):
+    """The final recipe, the macro lane's round 0 (dt.py:<drift|full|bc>_macro[_sS]), for the
+    DriftModel, the FullModel and its behaviour-cloning control, each training seed in turn
+    (the DriftModels' first), each model evaluated as it is done, under the final rows' names,
+    beside the coach with the macro itself (coach_macro, a reference line)."""
+    out = [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
+           dict(name="collect_hold_focus", run="collect", config="configs/collect_hold_focus.py")]
+    order = [("drift", seed) for seed in seeds] + [
+        (family, seed) for seed in seeds for family in ("bc", "full")]
+    for family, seed in order:
+        suffix = f"_s{seed}" if seed else ""
+        out += [dict(name=f"{family}_macro{suffix}", run="train",
+                     config=f"configs/lighthouse/dt.py:{family}_macro{suffix}",
+                     workdir=dt.final_workdir(family, seed)),
+                evaluation(f"eval_{family}_final_s{seed}", ["coach_macro", final_row(family, seed)])]
+    return out
+
+
+def final_rows(seeds=FINAL_SEEDS) -> list[str]:
+    return ([recipe_row("drift", recipe, 0) for recipe in dt.RECIPES]
+            + [final_row(family, seed) for family in dt.FINAL_FAMILIES for seed in seeds])
+
+
 def nodrift_rows(n: int, bc: bool = False) -> list[str]:
     """The no-drift exploring lane's rows, round 0 (the offline NoDriftModel) to n (bc: its
     behaviour-cloning control's, NoDriftBC_r<N>...)."""
@@ -196,7 +260,8 @@ def report():
                       + nodrift_rows(NODRIFT_ROUNDS, bc=True) + hold_rows(HOLD_ROUNDS)
                       + [r for family in ("drift", "full") for seed in MACRO_SEEDS
                          for r in macro_rows(MACRO_ROUNDS, seed, family)]
-                      + [macro_expert_row(), macro_fixed_row()])
+                      + [macro_expert_row(), macro_fixed_row(), "coach_macro"]
+                      + final_rows())
 
 
 def planner_lane():

@@ -49,6 +49,10 @@ def make_actor(spec: ControllerSpec, protocol: Protocol):
         return actors.CoachActor(drift=False)
     if spec.kind == "coach_drift":
         return actors.CoachActor(drift=True)
+    if spec.kind == "coach_macro":
+        return actors.CoachActor(drift=True, drift_hold=spec.hold_steps,
+                                 drift_hold_min=spec.hold_steps,
+                                 drift_cooldown=spec.cooldown_steps)
     if spec.kind == "ai":
         return actors.GameAIActor(difficulty=protocol.difficulty)
     if spec.kind == "dt":
@@ -166,9 +170,9 @@ def run_job(job: EpisodeJob) -> dict:
         record["drift_threshold"] = spec.drift_threshold or 0.0
         if spec.drift_sample:
             record["drift_sample"] = True
-        if spec.hold_steps:
-            record.update(hold_steps=spec.hold_steps, cooldown_steps=spec.cooldown_steps,
-                          drift_holds=actor.describe()["drift_holds"])
+    if spec.hold_steps:  # a DT's drift macro, or coach_macro's
+        record.update(hold_steps=spec.hold_steps, cooldown_steps=spec.cooldown_steps,
+                      drift_holds=actor.describe()["drift_holds"])
     if job.video_path:
         write_video(frames, job.video_path)
         record["video"] = job.video_path

@@ -14,7 +14,9 @@ AI-controlled kart ("Expected 0 actions, got 1"), but its race already differs w
 The unperturbed lap (seed base_seed, no perturbation) of each controller is reported apart.
 
 Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaseline heuristic),
-"coach_drift" (drift on: the paper's Baseline), "ai" (the game's AI), any number of
+"coach_drift" (drift on: the paper's Baseline), "coach_macro" (the drift coach with the DTs' drift
+macro, controllers.DRIFT_MACRO: each drift it starts held 16 steps, then none for 6; a reference
+line for the DTs that drive with it, not the paper's), "ai" (the game's AI), any number of
 Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
 [#drift_sample=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
 --target_return; for a sweep, one name per target; L: it drifts when its drift logit exceeds L,
@@ -42,9 +44,10 @@ IMAGE_SHAPE = (96, 128, 3)
 BUILTIN_CONTROLLERS = {
     "coach": "aim-point coach, drift off",
     "coach_drift": "aim-point coach, drift on",
+    "coach_macro": "aim-point coach, drift on, each drift held 16 steps then none for 6",
     "ai": "the game's AI",
 }
-CONTROLLER_HELP = ("use coach, coach_drift, ai, "
+CONTROLLER_HELP = ("use coach, coach_drift, coach_macro, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
                    "[#drift_threshold=L][#drift_sample=1][#hold=H[#cooldown=C]] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
@@ -63,7 +66,8 @@ class EvaluationError(RuntimeError):
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A controller to evaluate. kind: "coach", "coach_drift", "ai", "dt" or "planner"."""
+    """A controller to evaluate. kind: "coach", "coach_drift", "coach_macro", "ai", "dt" or
+    "planner"."""
 
     name: str  # shown in the tables; also its directory under runs/ (sanitised)
     kind: str
@@ -76,8 +80,8 @@ class ControllerSpec:
     drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
     target_per_metre: float | None = None  # dt: target_return = this * the track's laps' length
     drift_sample: bool = False  # dt: drift with its predicted probability (seeded draws)
-    hold_steps: int = 0  # dt: each drift it starts held this many steps (0: no drift macro)
-    cooldown_steps: int = 0  # dt, with hold_steps: then no drift for this many steps
+    hold_steps: int = 0  # dt, coach_macro: each drift it starts held this many steps (0: none)
+    cooldown_steps: int = 0  # dt, coach_macro, with hold_steps: then no drift for this many
 
     @property
     def render(self) -> bool:
@@ -169,7 +173,7 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
 
 
 def parse_controller(text: str) -> ControllerSpec:
-    """"coach" | "coach_drift" | "ai" |
+    """"coach" | "coach_drift" | "coach_macro" | "ai" |
     "[NAME=]<kind>:<workdir>[@best|@latest][#target=R][#drift_threshold=L]"
     -> a spec, kind one of dt, planner, planner_nodrift (the # options: dt only).
 
@@ -177,6 +181,11 @@ def parse_controller(text: str) -> ControllerSpec:
     checkpoint).
     """
     text = text.strip()
+    if text == "coach_macro":
+        from jaxkart.controllers import DRIFT_MACRO
+
+        return ControllerSpec(name=text, kind=text, hold_steps=DRIFT_MACRO[0],
+                              cooldown_steps=DRIFT_MACRO[1])
     if text in BUILTIN_CONTROLLERS:
         return ControllerSpec(name=text, kind=text)
     match = re.fullmatch(rf"(?:([^=]*)=)?({'|'.join(WORKDIR_CONTROLLERS)}):(.*)", text)

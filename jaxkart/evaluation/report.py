@@ -24,6 +24,9 @@ from jaxkart.evaluation.protocol import BUILTIN_CONTROLLERS, UNPERTURBED, Protoc
 STAT_NAMES = ("mean", "median", "std", "max", "min", "range")
 # The references of the paired comparison: the coaches, whose runs are perturbed like a DT's.
 PAIRED_REFERENCES = ("coach", "coach_drift")
+# The built-in controllers' reference lines in the figures.
+REFERENCE_STYLES = {"coach": "tab:green", "coach_drift": "tab:olive", "coach_macro": "tab:purple",
+                    "ai": "tab:red"}
 CSV_FIELDS = ("controller", "kind", "run", "seed", "perturbed", "perturb_steps",
               "perturb_start", "steps", "return", "finished", "truncated", "rescues",
               "distance", "finish_time", "drift_steps", "checkpoint_step", "wall_s", "steps_per_s",
@@ -251,10 +254,9 @@ def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None =
     for yi, value in zip(y, medians, strict=True):
         ax.annotate(_fmt(float(value), 1), (left + 0.01 * span, yi), ha="left", va="center",
                     fontsize=8, color="white", fontweight="bold")
-    styles = {"coach": "tab:green", "coach_drift": "tab:olive", "ai": "tab:red"}
     for row, value in zip(rows, medians, strict=True):
-        if row["controller"] in styles and row.get("kind") == row["controller"]:
-            ax.axvline(value, color=styles[row["controller"]], linestyle="--", linewidth=1.0,
+        if row["controller"] in REFERENCE_STYLES and row.get("kind") == row["controller"]:
+            ax.axvline(value, color=REFERENCE_STYLES[row["controller"]], linestyle="--", linewidth=1.0,
                        label=f"{row['controller']} median {_fmt(float(value), 1)}")
     ax.set_yticks(y, names, fontsize=8)
     ax.set_xlim(left, float(np.nanmax(maxs)) + 0.03 * span)
