@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxkart.controllers import DRIFT_MACRO
+
 FORMAT_VERSION = 1
 UNPERTURBED = "unperturbed"  # the "run" of the unperturbed lap's record
 IMAGE_SHAPE = (96, 128, 3)
@@ -182,8 +184,6 @@ def parse_controller(text: str) -> ControllerSpec:
     """
     text = text.strip()
     if text == "coach_macro":
-        from jaxkart.controllers import DRIFT_MACRO
-
         return ControllerSpec(name=text, kind=text, hold_steps=DRIFT_MACRO[0],
                               cooldown_steps=DRIFT_MACRO[1])
     if text in BUILTIN_CONTROLLERS:

@@ -256,8 +256,8 @@ def plot_bars(rows: list[dict], key: str, path, ylabel: str, title: str | None =
                     fontsize=8, color="white", fontweight="bold")
     for row, value in zip(rows, medians, strict=True):
         if row["controller"] in REFERENCE_STYLES and row.get("kind") == row["controller"]:
-            ax.axvline(value, color=REFERENCE_STYLES[row["controller"]], linestyle="--", linewidth=1.0,
-                       label=f"{row['controller']} median {_fmt(float(value), 1)}")
+            ax.axvline(value, color=REFERENCE_STYLES[row["controller"]], linestyle="--",
+                       linewidth=1.0, label=f"{row['controller']} median {_fmt(float(value), 1)}")
     ax.set_yticks(y, names, fontsize=8)
     ax.set_xlim(left, float(np.nanmax(maxs)) + 0.03 * span)
     ax.set_xlabel(ylabel)
