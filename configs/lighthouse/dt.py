@@ -195,13 +195,9 @@ def get_config(arg="drift_k60"):
                                 data__upweight_fraction=0.1, data__upweight=3)
     config = paths.set_fields(drift.get_config(), data__store=f"{paths.PAPER},{paths.NODRIFT}",
                               **dict(DT, model__context_length=60))
-    family, _, rest = arg.partition("_")
-    recipe = seeded(rest)[0]
+    name, seed = seeded(arg)
+    family, _, recipe = name.partition("_")
     if family in FINAL_FAMILIES and recipe in RECIPES:
-        name, seed = seeded(arg)
-        if name != f"{family}_{recipe}":
-            raise ValueError(f"unknown DT stage {arg!r}: <drift|full|bc>_<recipe>[_sS], "
-                             f"recipe one of {', '.join(RECIPES)}")
         stores, onset_weight = RECIPES[recipe]
         config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
                                   data__store=",".join(stores), init_from=SHIPPED,

@@ -12,11 +12,12 @@ from configs.lighthouse import stages as s
 
 def new_stages(before=()):
     """The lane's stages that are not in `before` (one list of stages: each name once)."""
-    out = list(before)
+    names, out = {x["name"] for x in before}, []
     for stage in s.final_lane() + s.recipe_lane():
-        if stage["name"] not in {x["name"] for x in out}:
+        if stage["name"] not in names:
+            names.add(stage["name"])
             out.append(stage)
-    return out[len(before):]
+    return out
 
 
 def stages():
