@@ -360,9 +360,24 @@ def read_frame(image_shape=IMAGE_SHAPE) -> np.ndarray:
     from OpenGL import GL
 
     height, width = image_shape[0], image_shape[1]
+    clear_gl_errors(GL)
     GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
     data = GL.glReadPixels(0, 0, width, height, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
     return np.frombuffer(data, np.uint8).reshape(height, width, 3)[::-1].copy()
+
+
+def clear_gl_errors(GL, limit: int = 32) -> int:
+    """Takes the GL errors left pending by the game's own drawing; returns how many there were.
+
+    PyOpenGL checks glGetError after each of its calls, and GL keeps an error until someone asks
+    for it, so an error the game's renderer left behind is reported by our next call (seen once
+    in CI: GL_INVALID_OPERATION raised by glPixelStorei(GL_PACK_ALIGNMENT, 1), a call that
+    cannot raise it). The game drew its frame anyway; our own calls stay checked after this.
+    """
+    count = 0
+    while count < limit and GL.glGetError() != GL.GL_NO_ERROR:
+        count += 1
+    return count
 
 
 def _action_dict(action) -> dict:

@@ -167,6 +167,38 @@ def second_env() -> dict:
     return {"error": None}
 
 
+def stale_gl_error() -> dict:
+    """A GL error left pending before the frame is read (as the game's own drawing can leave
+    one): whether PyOpenGL reports it on an unrelated call (the control), how many errors
+    read_frame cleared, and whether the frame it read is the one the game drew."""
+    import ctypes
+
+    from OpenGL import GL
+
+    from jaxkart.env import SuperTuxKartEnv, read_frame
+
+    env = SuperTuxKartEnv(render=True, max_steps=50)
+    obs, _ = env.reset(seed=3)
+    raw = ctypes.CDLL("libGL.so.1")  # unchecked: the error stays pending, as the game's would
+    raw.glPixelStorei(GL.GL_PACK_ALIGNMENT, 3)  # 3 is not an alignment: GL_INVALID_VALUE
+    try:
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        control = None
+    except GL.GLError as e:
+        control = int(e.err)
+    raw.glPixelStorei(GL.GL_PACK_ALIGNMENT, 3)
+    raw.glPixelStorei(GL.GL_PACK_ALIGNMENT, 3)  # GL keeps one error per kind: still one
+    try:
+        frame = read_frame(env.image_shape)
+        error = None
+    except Exception as e:  # noqa: BLE001
+        frame, error = None, f"{type(e).__name__}: {e}"
+    env.close()
+    return {"control": control, "error": error,
+            "same_frame": bool(frame is not None and (frame == obs["image"]).all()),
+            "frame_std": float(frame.std()) if frame is not None else 0.0}
+
+
 def make_env(**kwargs) -> dict:
     from jaxkart.env import SuperTuxKartEnv
 

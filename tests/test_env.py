@@ -51,6 +51,18 @@ def test_gymnasium_check_env_passes(render, flat):
 
 
 @pytest.mark.game
+def test_a_gl_error_left_by_the_game_does_not_fail_the_frame_read():
+    # CI once failed check_env with GL_INVALID_OPERATION raised by glPixelStorei, a call that
+    # cannot raise it: PyOpenGL reports whatever error is pending, and the game's drawing had left
+    # one. The control shows a pending error does fail a checked call; read_frame clears it first
+    # and reads the frame the game drew.
+    result = probe("stale_gl_error")
+    assert result["control"] == 0x0501  # GL_INVALID_VALUE, from the unchecked call before it
+    assert result["error"] is None, result["error"]
+    assert result["same_frame"] and result["frame_std"] > 1.0
+
+
+@pytest.mark.game
 def test_check_env_fails_on_the_wall_clock():
     # The control: with the scenery animated by the wall clock (the game's own behaviour),
     # check_env's seed-determinism check fails, so the test above can fail.
