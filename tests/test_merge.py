@@ -37,13 +37,14 @@ def _runs(name, kind, rng, target=None):
     return out
 
 
-def _evaluation(path, runs_by_name, protocol=Protocol()):
+def _evaluation(path, runs_by_name, protocol=None):
     records = [r for rs in runs_by_name.values() for r in rs if r["run"] != UNPERTURBED]
     unperturbed = [r for rs in runs_by_name.values() for r in rs if r["run"] == UNPERTURBED]
     specs = {name: {"kind": rs[0]["kind"], **({"target_return": rs[0]["target_return"]}
                                               if rs[0]["target_return"] else {})}
              for name, rs in runs_by_name.items()}
-    report.write_results(path, records, unperturbed, protocol, RUNS, controllers=specs)
+    report.write_results(path, records, unperturbed, protocol or Protocol(), RUNS,
+                         controllers=specs)
     return records, unperturbed, specs
 
 
