@@ -73,6 +73,28 @@ def test_only_training_tracks_are_collected_and_every_model_trains_on_them_alone
     assert {s["config"].split(":")[1] for s in stages if s["run"] == "collect"} == set(split.TRAIN)
 
 
+def test_more_laps_of_a_track_take_new_seeds_and_their_own_store():
+    from configs.tracks import collect, split
+
+    base, more = collect.get_config("zengarden"), collect.get_config("zengarden_x5")
+    count = lambda c: sum(g["episodes"] for g in c.schedule)  # noqa: E731
+    assert (count(base), count(more)) == (30, 150) and more.track == "zengarden"
+    assert more.store == collect.store("zengarden") + "_x5" != base.store
+    first = set(range(base.base_seed, base.base_seed + 30))
+    assert not first & set(range(more.base_seed, more.base_seed + 150))
+    assert more.base_seed + 150 <= collect.get_config(split.TRAIN[2]).base_seed  # no overlap
+    assert [g["noise_level"] for g in more.schedule] == [g["noise_level"] for g in base.schedule]
+    for bad in ("mines_x5", "zengarden_x7"):
+        with pytest.raises(ValueError, match="not a training track"):
+            collect.get_config(bad)
+    # The volume experiment trains on those laps only, and screens on seeds no evaluation uses.
+    stages = experiment.load_stages("configs/tracks/volume.py")
+    assert {a for s in stages if s["run"] == "train" for a in s["args"]
+            if a.startswith("--config.data.store=")} == {f"--config.data.store={more.store}"}
+    screens = [s["args"] for s in stages if s["run"] == "evaluate"]
+    assert screens and all(a[a.index("--base_seed") + 1] == "9000" for a in screens)
+
+
 def test_the_models_join_every_tracks_evaluation_rgb_first():
     from configs.tracks import baselines, evaluate_models, multitrack, split
 
