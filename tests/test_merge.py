@@ -69,8 +69,12 @@ def test_a_merge_reports_what_one_evaluation_of_every_row_would(two):
     merged = json.loads((tmp_path / "m" / "summary.json").read_text())
     assert [r["controller"] for r in merged["table"]] == [
         "coach", "coach_drift", "Old_s0", "New_s1", "New_s2"]
-    for key in ("table", "paired", "unperturbed", "controllers", "markdown", "protocol"):
+    for key in ("table", "paired", "unperturbed", "controllers", "protocol"):
         assert merged[key] == one[key], key
+    # results.md: one evaluation's, and a line that names the inputs and the rows they share
+    text = (tmp_path / "m" / "results.md").read_text()
+    assert text.startswith(one["markdown"]) and merged["markdown"] == text
+    assert "the rows they share (coach, coach_drift) played alike" in text
     assert merged["merged_from"] == [str(tmp_path / "a"), str(tmp_path / "b")]
     assert summary["table"] == one["table"]
     assert (tmp_path / "m" / "runs.csv").read_text() == (tmp_path / "one" / "runs.csv").read_text()

@@ -116,6 +116,12 @@ def merge(inputs, out) -> dict:
     summary = write_results(out, records, unperturbed, Protocol(**fields), runs,
                             controllers=specs)
     summary["merged_from"] = [str(p) for p, _, _ in reports]
+    shared = sorted(name for name in rows_of
+                    if sum(name in {r["controller"] for r in rows} for _, _, rows in reports) > 1)
+    summary["markdown"] += (
+        f"\nMerged from {', '.join(summary['merged_from'])} (`python -m jaxkart.evaluation.merge`):"
+        f" the rows they share ({', '.join(shared) or 'none'}) played alike, run for run.\n")
+    fileio.write_text(Path(out) / "results.md", summary["markdown"])
     fileio.write_json(Path(out) / "summary.json", summary)
     return summary
 
