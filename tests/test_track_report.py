@@ -92,7 +92,8 @@ def test_more_laps_of_a_track_take_new_seeds_and_their_own_store():
     assert {a for s in stages if s["run"] == "train" for a in s["args"]
             if a.startswith("--config.data.store=")} == {f"--config.data.store={more.store}"}
     screens = [s["args"] for s in stages if s["run"] == "evaluate"]
-    assert screens and all(a[a.index("--base_seed") + 1] == "9000" for a in screens)
+    assert screens[:-1] and all(a[a.index("--base_seed") + 1] == "9000" for a in screens[:-1])
+    assert "--base_seed" not in screens[-1]  # the protocol (seeds 1234+) after the screens
 
 
 def test_the_models_join_every_tracks_evaluation_rgb_first():

@@ -8,7 +8,7 @@ lighthouse took 300 laps before its DT drove. Here: 150 more zengarden laps (the
 drift and noise, collect.py:zengarden_x5), the shipped DT trained on them with its encoder
 frozen (multitrack.py's recipe for the first DAgger learner, on one track) and end to end,
 then a screen on race seeds 9000+ (no evaluation uses them): 10 runs each, beside the coaches
-and the AI.
+and the AI; the end-to-end model, which drove, then on the protocol (seeds 1234+).
 """
 
 from configs.tracks import collect, evaluate_models, multitrack
@@ -49,4 +49,9 @@ def stages():
                    f"end_to_end=dt:{R}/end_to_end{TARGET}",
                    "--track", TRACK, "--runs", "10", "--base_seed", "9000",
                    "--out", f"{R}/screen"]),
+        # The protocol as it is on the track (20 runs, seeds 1234+), beside the coaches and
+        # the AI: after the screen above picked the model, not before.
+        dict(name="eval_end_to_end", run="evaluate",
+             args=["--controllers", f"coach,coach_drift,ai,DriftModel_{TRACK}=dt:{R}/end_to_end"
+                   f"{TARGET}", "--track", TRACK, "--runs", "20", "--out", f"{R}/eval"]),
     ]
