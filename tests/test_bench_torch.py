@@ -84,6 +84,7 @@ def test_tiny_size_matches_jaxkarts_tiny_model(frozen):
     result = torch_reference.bench_torch_train(frozen, batch=1, time=4, repeats=1, warmup=0,
                                            threads=1, size="tiny")
     assert result["size"] == "tiny" and math.isfinite(result["loss"])
+    assert result["onednn"] is False  # its backward aborted in oneDNN on an AMD EPYC host
 
 
 @pytest.mark.parametrize("frozen", [True, False], ids=["frozen", "trained"])

@@ -302,7 +302,8 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
     Returns:
       A JSON-serialisable dict: framework, torch_version, transformers_version, encoder, size,
       batch, time, threads, attn_implementation, warmup, step_s_median, step_s_all, steps_per_s,
-      timesteps_per_s (batch * time / median), params (trainable), loss (the last step's).
+      timesteps_per_s (batch * time / median), params (trainable), loss (the last step's),
+      onednn (whether torch's oneDNN kernels ran: not at the tiny size).
     """
     _require()
     threads = threads or os.cpu_count() or 1
@@ -311,11 +312,20 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
                                   size=size)
     inputs = random_batch(frozen, batch, time, seed, size)
     times, loss = [], float("nan")
-    for i in range(warmup + repeats):
-        start = perf_counter()
-        loss = step(inputs)
-        if i >= warmup:
-            times.append(perf_counter() - start)
+    # oneDNN's backward at the tiny widths aborts the process ("double free or corruption") on
+    # an AVX2 AMD EPYC host (torch 2.13.0+cpu, session 15; the paper's widths train there):
+    # "tiny" is a size for quick checks, so it runs on torch's own kernels.
+    onednn, before = size != "tiny", torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = onednn and before
+    try:
+        for i in range(warmup + repeats):
+            start = perf_counter()
+            loss = step(inputs)
+            if i >= warmup:
+                times.append(perf_counter() - start)
+    finally:
+        torch.backends.mkldnn.enabled = before
+    onednn = onednn and before
     median = statistics.median(times)
     return {"framework": "pytorch", "torch_version": torch.__version__,
             "transformers_version": transformers.__version__,
@@ -325,7 +335,7 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
             "step_s_median": round(median, 4), "step_s_all": [round(t, 4) for t in times],
             "steps_per_s": round(1 / median, 3),
             "timesteps_per_s": round(batch * time / median, 1),
-            "params": trainable_params(model), "loss": loss}
+            "params": trainable_params(model), "loss": loss, "onednn": onednn}
 
 
 def part_torch(s) -> dict:
