@@ -315,8 +315,9 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
     # oneDNN's backward at the tiny widths aborts the process ("double free or corruption") on
     # an AVX2 AMD EPYC host (torch 2.13.0+cpu, session 15; the paper's widths train there):
     # "tiny" is a size for quick checks, so it runs on torch's own kernels.
-    onednn, before = size != "tiny", torch.backends.mkldnn.enabled
-    torch.backends.mkldnn.enabled = onednn and before
+    before = torch.backends.mkldnn.enabled
+    onednn = size != "tiny" and before
+    torch.backends.mkldnn.enabled = onednn
     try:
         for i in range(warmup + repeats):
             start = perf_counter()
@@ -325,7 +326,6 @@ def bench_torch_train(frozen: bool, batch: int, time: int, repeats: int, warmup:
                 times.append(perf_counter() - start)
     finally:
         torch.backends.mkldnn.enabled = before
-    onednn = onednn and before
     median = statistics.median(times)
     return {"framework": "pytorch", "torch_version": torch.__version__,
             "transformers_version": transformers.__version__,

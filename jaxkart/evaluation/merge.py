@@ -74,7 +74,7 @@ def merge(inputs, out) -> dict:
     reports = [(Path(p), *read_report(p)) for p in inputs]
     first, summary0, _ = reports[0]
     protocol, runs = summary0["protocol"], summary0["runs_per_controller"]
-    specs, rows_of, source, targets = {}, {}, {}, {}
+    specs, rows_of, source, targets, shared = {}, {}, {}, {}, set()
     for path, summary, rows in reports:
         if summary["protocol"] != protocol or summary["runs_per_controller"] != runs:
             raise EvaluationError(
@@ -91,6 +91,7 @@ def merge(inputs, out) -> dict:
             if name not in rows_of:
                 specs[name], rows_of[name], source[name] = spec, mine, path
                 continue
+            shared.add(name)
             if spec != specs[name]:
                 raise EvaluationError(
                     f"{name} is a different controller in {source[name]} and in {path} "
@@ -116,11 +117,9 @@ def merge(inputs, out) -> dict:
     summary = write_results(out, records, unperturbed, Protocol(**fields), runs,
                             controllers=specs)
     summary["merged_from"] = [str(p) for p, _, _ in reports]
-    shared = sorted(name for name in rows_of
-                    if sum(name in {r["controller"] for r in rows} for _, _, rows in reports) > 1)
     summary["markdown"] += (
         f"\nMerged from {', '.join(summary['merged_from'])} (`python -m jaxkart.evaluation.merge`):"
-        f" the rows they share ({', '.join(shared) or 'none'}) played alike, run for run.\n")
+        f" the rows they share ({', '.join(sorted(shared)) or 'none'}) played alike, run for run.\n")
     fileio.write_text(Path(out) / "results.md", summary["markdown"])
     fileio.write_json(Path(out) / "summary.json", summary)
     return summary
