@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from jaxkart import determinism
@@ -81,6 +82,70 @@ def test_the_stress_harness_plays_under_load_and_finds_a_changed_lap(tmp_path, c
     assert "coach/run_0000.json" in (out / "stress.md").read_text()
     with pytest.raises(stress.StressError, match="quiet or busyN"):
         stress.run(["coach"], out, conditions=["quiet", "loud"], repeats=1, runs=1, workers=1)
+
+
+_TRACE_RECORDS = """
+import json, sys
+from jaxkart.evaluation import trace
+out = {}
+for perturbed in (True, False):
+    record, _ = trace.trace(sys.argv[1], track="lighthouse", seed=1235, steps=70,
+                            perturbed=perturbed)
+    out[str(perturbed)] = record
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.game
+def test_trace_replays_a_protocol_run_with_its_perturbation_and_writes_its_frames(
+        dt_workdir, tmp_path):
+    # Each play in its own process: a process runs the game in one mode (rendered or not).
+    import subprocess
+    import sys
+
+    import imageio.v3 as iio
+
+    from jaxkart.evaluation.protocol import perturbation
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "jaxkart.evaluation.trace", *args],
+                              capture_output=True, text=True, timeout=600)
+
+    tiny = f"tiny=dt:{dt_workdir}#target=300"
+    frames = tmp_path / "frames"
+    done = cli("--controller", tiny, "--run", "1", "--steps", "70", "--from", "50", "--every",
+               "10", "--frames", str(frames))
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith(f"{tiny} on lighthouse, run 1 (seed 1235, perturbed): 70 steps")
+    assert [int(x.split()[0]) for x in lines[2:]] == [50, 60]
+    written = sorted(p.name for p in frames.iterdir())
+    assert written == ["sheet.png", "step_00050.png", "step_00060.png"]
+    first, second = (iio.imread(frames / name) for name in written[1:])
+    assert first.shape == (96, 128, 3) and (first != second).any()
+    # the contact sheet holds them side by side, in order
+    assert (iio.imread(frames / "sheet.png") == np.concatenate([first, second], 1)).all()
+    # The run an evaluation plays as run 1 (seed 1235, its start perturbation), to the action
+    # and the frame; and not the unperturbed lap of that seed.
+    played = subprocess.run([sys.executable, "-c", _TRACE_RECORDS, tiny], capture_output=True,
+                            text=True, timeout=600)
+    assert played.returncode == 0, played.stderr
+    records = json.loads(played.stdout.splitlines()[-1])
+    perturbed, plain = records["True"], records["False"]
+    assert perturbed["perturb_steps"] == len(perturbation(1235)) and not plain["perturb_steps"]
+    ev.evaluate([tiny], tmp_path / "eval", runs=2, max_steps=70, workers=1, quiet=True)
+    run = json.loads((tmp_path / "eval/runs/tiny/run_0001.json").read_text())
+    assert perturbed["digests"]["actions"] == run["digests"]["actions"]
+    assert perturbed["digests"]["frames"] == run["digests"]["frames"]
+    assert plain["digests"]["actions"] != run["digests"]["actions"]
+    # Frames already there are never overwritten; an unrendered controller has none to write.
+    again = cli("--controller", tiny, "--run", "1", "--steps", "5", "--frames", str(frames))
+    assert again.returncode == 2 and "is not empty" in again.stderr
+    assert sorted(p.name for p in frames.iterdir()) == written
+    coach = cli("--controller", "coach", "--run", "0", "--steps", "5", "--frames",
+                str(tmp_path / "coach"))
+    assert coach.returncode == 2 and "is not rendered" in coach.stderr
+    assert not (tmp_path / "coach").exists()
 
 
 @pytest.mark.game

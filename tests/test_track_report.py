@@ -96,6 +96,33 @@ def test_more_laps_of_a_track_take_new_seeds_and_their_own_store():
     assert "--base_seed" not in screens[-1]  # the protocol (seeds 1234+) after the screens
 
 
+def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_one():
+    from configs.tracks import collect, end_to_end, split
+
+    stages = experiment.load_stages("configs/tracks/end_to_end.py")
+    [dt] = [s for s in stages if s["name"] == "dt"]
+    [store] = [a for a in dt["args"] if a.startswith("--config.data.store=")]
+    assert store.split("=", 1)[1].split(",") == [collect.store(f"{t}_x5")
+                                                 for t in end_to_end.TRACKS]
+    assert set(end_to_end.TRACKS) <= set(split.TRAIN)
+    collected = {s["config"].split(":")[1] for s in stages if s["run"] == "collect"}
+    assert collected == {f"{t}_x5" for t in end_to_end.TRACKS}
+    # Every held-out track is evaluated with the protocol (seeds 1234+), never screened or
+    # collected; the training tracks are screened on seeds 9000+ before their protocol.
+    assert sorted(end_to_end.HELD_OUT) == sorted(split.HELD_OUT)
+    evals = {s["name"]: s["args"] for s in stages if s["run"] == "evaluate"}
+    for track in split.HELD_OUT:
+        args = evals[f"heldout_{track}"]
+        assert args[args.index("--track") + 1] == track and "--base_seed" not in args
+        assert args[args.index("--runs") + 1] == "20"
+    screened = {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen_")}
+    assert screened == set(end_to_end.TRACKS)
+    assert all(evals[f"screen_{t}"][evals[f"screen_{t}"].index("--base_seed") + 1] == "9000"
+               for t in end_to_end.TRACKS)
+    names = [s["name"] for s in stages]
+    assert names.index("dt") < min(names.index(n) for n in evals) and names[-1] == "report"
+
+
 def test_the_models_join_every_tracks_evaluation_rgb_first():
     from configs.tracks import baselines, evaluate_models, multitrack, split
 
