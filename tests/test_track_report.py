@@ -100,10 +100,15 @@ def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_on
     from configs.tracks import collect, end_to_end, split
 
     stages = experiment.load_stages("configs/tracks/end_to_end.py")
-    [dt] = [s for s in stages if s["name"] == "dt"]
+    [dt, *more] = [s for s in stages if s["run"] == "train" and s["workdir"].startswith(end_to_end.R)]
     [store] = [a for a in dt["args"] if a.startswith("--config.data.store=")]
     assert store.split("=", 1)[1].split(",") == [collect.store(f"{t}_x5")
                                                  for t in end_to_end.TRACKS]
+    # each training stage on the same stores, from the one before
+    assert [s["name"] for s in [dt, *more]] == [n for n, _ in end_to_end.STAGES]
+    for before, stage in zip([dt, *more], more):
+        assert store in stage["args"]
+        assert f"--config.init_from={before['workdir']}" in stage["args"]
     assert set(end_to_end.TRACKS) <= set(split.TRAIN)
     collected = {s["config"].split(":")[1] for s in stages if s["run"] == "collect"}
     assert collected == {f"{t}_x5" for t in end_to_end.TRACKS}
@@ -120,7 +125,11 @@ def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_on
     assert all(evals[f"screen_{t}"][evals[f"screen_{t}"].index("--base_seed") + 1] == "9000"
                for t in end_to_end.TRACKS)
     names = [s["name"] for s in stages]
-    assert names.index("dt") < min(names.index(n) for n in evals) and names[-1] == "report"
+    last = names.index(end_to_end.STAGES[-1][0])
+    assert last < min(names.index(n) for n in evals) and names[-1] == "report"
+    # the protocol plays the last stage's model
+    assert all(f"dt:{end_to_end.R}/{end_to_end.STAGES[-1][0]}#" in evals[f"eval_{t}"][1]
+               for t in end_to_end.TRACKS)
 
 
 def test_the_models_join_every_tracks_evaluation_rgb_first():

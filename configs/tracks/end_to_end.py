@@ -8,7 +8,7 @@ never collected, tuned or screened on). Each gets collect.py's `<track>_x5` stor
 the same drift and noise mix, race seeds no evaluation uses. The DT starts from volume.py's
 zengarden model (the shipped lighthouse DT trained end to end on zengarden; its two stages are
 included, so the command runs from nothing) and trains on every track's store at once, the
-coach's steer as labels. Then a screen on race seeds 9000+ (10 runs a track) and the protocol
+coach's steer as labels, in STAGES. Then a screen on race seeds 9000+ (10 runs a track) and the protocol
 as it is (20 runs, seeds 1234+, beside the coaches and the AI, one evaluation per track),
 after the screen; then the protocol on the held-out tracks, shortest lap first; then one table
 and figure over the tracks.
@@ -26,7 +26,11 @@ STORES = ",".join(collect.store(f"{t}_x5") for t in TRACKS)
 R = "runs/tracks/end_to_end"
 NAME = f"DriftModel_{len(TRACKS)}tracks"
 TARGET = f"#target_per_metre={evaluate_models.TARGET_PER_METRE}"
-STEPS = 1200
+# Each stage trains on from the one before (a new cosine schedule); the screen plays each, the
+# protocol the last. Session 16: after "dt" (1,200 steps) the DT lapped lighthouse 10 of 10
+# screened, zengarden 6 and snowtuxpeak 1, each stuck at one place, its validation loss
+# still falling; so 1,500 more.
+STAGES = (("dt", 1200), ("dt2", 1500))
 
 
 def _volume(name: str) -> dict:
@@ -41,7 +45,7 @@ def _evaluate(name: str, track: str, controllers: str, runs: int, out: str, *ext
 
 
 def stages():
-    model = f"{NAME}=dt:{R}/dt{TARGET}"
+    model = f"{NAME}=dt:{R}/{STAGES[-1][0]}{TARGET}"
     baselines = "coach,coach_drift,ai"
     end_to_end = [a for a in multitrack.FROZEN_SHIPPED
                   if not a.startswith(("--config.model.frozen_encoder",
@@ -49,13 +53,19 @@ def stages():
     out = [_volume(f"collect_{volume.TRACK}_x5"), _volume("end_to_end")]
     out += [dict(name=f"collect_{t}_x5", run="collect", config=f"configs/tracks/collect.py:{t}_x5")
             for t in TRACKS if t != volume.TRACK]
-    out.append(dict(name="dt", run="train", config="configs/drift.py", workdir=f"{R}/dt",
-                    args=["--config.train.progress_bar=False", f"--config.data.store={STORES}",
-                          f"--config.init_from={volume.R}/end_to_end", volume.LABELS,
-                          *end_to_end, "--config.model.frozen_encoder=False",
-                          "--config.data.batch_size=8", f"--config.train.steps={STEPS}",
-                          "--config.train.eval_every=300", "--config.train.checkpoint_every=100"]))
-    out += [_evaluate(f"screen_{t}", t, f"{baselines},{model}", 10, f"{R}/screen/{t}",
+    init = f"{volume.R}/end_to_end"
+    for stage, steps in STAGES:
+        out.append(dict(name=stage, run="train", config="configs/drift.py",
+                        workdir=f"{R}/{stage}",
+                        args=["--config.train.progress_bar=False",
+                              f"--config.data.store={STORES}", f"--config.init_from={init}",
+                              volume.LABELS, *end_to_end, "--config.model.frozen_encoder=False",
+                              "--config.data.batch_size=8", f"--config.train.steps={steps}",
+                              "--config.train.eval_every=300",
+                              "--config.train.checkpoint_every=100"]))
+        init = f"{R}/{stage}"
+    screened = ",".join(f"{NAME}_{stage}=dt:{R}/{stage}{TARGET}" for stage, _ in STAGES)
+    out += [_evaluate(f"screen_{t}", t, f"{baselines},{screened}", 10, f"{R}/screen/{t}",
                       "--base_seed", "9000") for t in TRACKS]
     out += [_evaluate(f"eval_{t}", t, f"{baselines},{model}", 20, f"{R}/eval/{t}")
             for t in TRACKS]
