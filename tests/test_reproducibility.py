@@ -142,6 +142,11 @@ def test_trace_replays_a_protocol_run_with_its_perturbation_and_writes_its_frame
     again = cli("--controller", tiny, "--run", "1", "--steps", "5", "--frames", str(frames))
     assert again.returncode == 2 and "is not empty" in again.stderr
     assert sorted(p.name for p in frames.iterdir()) == written
+    (tmp_path / "a_file").write_text("kept")
+    onto_file = cli("--controller", tiny, "--run", "1", "--steps", "5", "--frames",
+                    str(tmp_path / "a_file"))
+    assert onto_file.returncode == 2 and "is not empty" in onto_file.stderr
+    assert (tmp_path / "a_file").read_text() == "kept"
     coach = cli("--controller", "coach", "--run", "0", "--steps", "5", "--frames",
                 str(tmp_path / "coach"))
     assert coach.returncode == 2 and "is not rendered" in coach.stderr

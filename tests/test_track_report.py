@@ -106,7 +106,7 @@ def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_on
                                                  for t in end_to_end.TRACKS]
     # each training stage on the same stores, from the one before
     assert [s["name"] for s in [dt, *more]] == [n for n, _ in end_to_end.STAGES]
-    for before, stage in zip([dt, *more], more):
+    for before, stage in zip([dt, *more][:-1], more, strict=True):
         assert store in stage["args"]
         assert f"--config.init_from={before['workdir']}" in stage["args"]
     assert set(end_to_end.TRACKS) <= set(split.TRAIN)

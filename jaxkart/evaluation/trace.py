@@ -9,11 +9,11 @@ printed every few steps (to see where two controllers part ways on a track), and
 --seed plays that race seed without a start perturbation (an evaluation's unperturbed lap);
 --run R plays the protocol's run R instead: seed base_seed + R with its start perturbation, as
 an evaluation plays it (the run a row of runs.csv names). --frames writes the observed frame
-of every printed step as a PNG (a rendered controller's).
+of every printed step as a PNG, and sheet.png (those frames in rows of six; a rendered
+controller's).
 
 Frames, the instruction set and the policy's XLA flags are pinned as in an evaluation's worker
-(jaxkart.determinism), so the trace is the one an evaluation of that seed plays without its
-start perturbation.
+(jaxkart.determinism), so the trace is the lap an evaluation plays from that seed.
 """
 
 from __future__ import annotations
@@ -90,9 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         print("trace: error: --run must be at least 0", file=sys.stderr)
         return 2
     frames_dir = Path(args.frames) if args.frames else None
-    if frames_dir is not None and frames_dir.exists() and any(frames_dir.iterdir()):
-        print(f"trace: error: {frames_dir} is not empty: give a new directory for --frames",
-              file=sys.stderr)
+    if frames_dir is not None and frames_dir.exists() and (
+            not frames_dir.is_dir() or any(frames_dir.iterdir())):
+        print(f"trace: error: {frames_dir} is not empty (or not a directory): give a new "
+              "directory for --frames", file=sys.stderr)
         return 2
     perturbed = args.run is not None
     seed = args.base_seed + args.run if perturbed else args.seed
