@@ -8,13 +8,13 @@ never collected, tuned or screened on). Each gets collect.py's `<track>_x5` stor
 the same drift and noise mix, race seeds no evaluation uses. The DT starts from volume.py's
 zengarden model (the shipped lighthouse DT trained end to end on zengarden; its two stages are
 included, so the command runs from nothing) and trains on every track's store at once, the
-coach's steer as labels, in STAGES. Then a screen on race seeds 9000+ (10 runs a track) and the protocol
-as it is (20 runs, seeds 1234+, beside the coaches and the AI, one evaluation per track),
+coach's steer as labels, in STAGES. Then a screen on race seeds 9000+ (10 runs a track) and
+the protocol as it is (20 runs, seeds 1234+, beside the coaches and the AI, one evaluation per track),
 after the screen; then the protocol on the held-out tracks, shortest lap first; then one table
 and figure over the tracks.
 """
 
-from configs.tracks import collect, evaluate_models, multitrack, split, volume
+from configs.tracks import collect, evaluate_models, split, volume
 
 TRACKS = split.TRAIN[:3]  # lighthouse, zengarden, snowtuxpeak
 # The held-out tracks by lap length, shortest first (results/tracks.md): olivermath, minigolf,
@@ -47,22 +47,15 @@ def _evaluate(name: str, track: str, controllers: str, runs: int, out: str, *ext
 def stages():
     model = f"{NAME}=dt:{R}/{STAGES[-1][0]}{TARGET}"
     baselines = "coach,coach_drift,ai"
-    end_to_end = [a for a in multitrack.FROZEN_SHIPPED
-                  if not a.startswith(("--config.model.frozen_encoder",
-                                       "--config.embedding_cache", "--config.data.batch_size"))]
     out = [_volume(f"collect_{volume.TRACK}_x5"), _volume("end_to_end")]
     out += [dict(name=f"collect_{t}_x5", run="collect", config=f"configs/tracks/collect.py:{t}_x5")
             for t in TRACKS if t != volume.TRACK]
     init = f"{volume.R}/end_to_end"
     for stage, steps in STAGES:
-        out.append(dict(name=stage, run="train", config="configs/drift.py",
-                        workdir=f"{R}/{stage}",
-                        args=["--config.train.progress_bar=False",
-                              f"--config.data.store={STORES}", f"--config.init_from={init}",
-                              volume.LABELS, *end_to_end, "--config.model.frozen_encoder=False",
-                              "--config.data.batch_size=8", f"--config.train.steps={steps}",
-                              "--config.train.eval_every=300",
-                              "--config.train.checkpoint_every=100"]))
+        out.append(volume.train(stage, *volume.END_TO_END, f"--config.train.steps={steps}",
+                                "--config.train.eval_every=300",
+                                "--config.train.checkpoint_every=100", workdir=f"{R}/{stage}",
+                                store=STORES, init_from=init))
         init = f"{R}/{stage}"
     screened = ",".join(f"{NAME}_{stage}=dt:{R}/{stage}{TARGET}" for stage, _ in STAGES)
     out += [_evaluate(f"screen_{t}", t, f"{baselines},{screened}", 10, f"{R}/screen/{t}",

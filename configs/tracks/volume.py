@@ -20,18 +20,26 @@ TARGET = f"#target_per_metre={evaluate_models.TARGET_PER_METRE}"
 LABELS = "--config.data.action_labels=expert_steer"  # the coach's own steer, noise or none
 
 
-def train(name: str, *args: str) -> dict:
-    return dict(name=name, run="train", config="configs/drift.py", workdir=f"{R}/{name}",
-                args=["--config.train.progress_bar=False", f"--config.data.store={STORE}",
-                      f"--config.init_from={multitrack.SHIPPED}", LABELS, *args])
+# The end-to-end recipe: multitrack.py's frozen one with the encoder trained, batch 8 (also
+# configs/tracks/end_to_end.py's).
+END_TO_END = [*(a for a in multitrack.FROZEN_SHIPPED
+                if not a.startswith(("--config.model.frozen_encoder", "--config.embedding_cache",
+                                     "--config.data.batch_size"))),
+              "--config.model.frozen_encoder=False", "--config.data.batch_size=8"]
+
+
+def train(name: str, *args: str, workdir: str | None = None, store: str = STORE,
+          init_from: str = multitrack.SHIPPED) -> dict:
+    """A DriftModel stage on `store`'s laps with the coach's steer as labels, from `init_from`."""
+    return dict(name=name, run="train", config="configs/drift.py",
+                workdir=workdir or f"{R}/{name}",
+                args=["--config.train.progress_bar=False", f"--config.data.store={store}",
+                      f"--config.init_from={init_from}", LABELS, *args])
 
 
 def stages():
     frozen = [a.replace(f"{multitrack.R}/embeddings_shipped", f"{R}/embeddings")
               for a in multitrack.FROZEN_SHIPPED]
-    end_to_end = [a for a in multitrack.FROZEN_SHIPPED
-                  if not a.startswith(("--config.model.frozen_encoder",
-                                       "--config.embedding_cache", "--config.data.batch_size"))]
     return [
         dict(name=f"collect_{TRACK}_x5", run="collect",
              config=f"configs/tracks/collect.py:{TRACK}_x5"),
@@ -41,8 +49,7 @@ def stages():
              args=["--controllers", f"coach,coach_drift,ai,frozen=dt:{R}/frozen{TARGET}",
                    "--track", TRACK, "--runs", "10", "--base_seed", "9000",
                    "--out", f"{R}/screen"]),
-        train("end_to_end", *end_to_end, "--config.model.frozen_encoder=False",
-              "--config.data.batch_size=8", "--config.train.steps=1000",
+        train("end_to_end", *END_TO_END, "--config.train.steps=1000",
               "--config.train.eval_every=250", "--config.train.checkpoint_every=100"),
         dict(name="screen_end_to_end", run="evaluate",
              args=["--controllers", f"coach,coach_drift,ai,frozen=dt:{R}/frozen{TARGET},"
