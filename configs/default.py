@@ -80,7 +80,7 @@ def get_config(arg=None):
 
     config.loss = ml_collections.ConfigDict()
     config.loss.weights = ml_collections.ConfigDict(  # weight of each predicted action's loss
-        dict(steer=1.0, acceleration=1.0, drift=1.0, brake=1.0))
+        dict(steer=1.0, acceleration=1.0, drift=1.0, brake=1.0, aim=1.0))  # aim: model.aim_head
     config.loss.planner_steer_speed = 0.0  # planner only: > 0 also fits the coach's steer
     # tanh(planner_steer_speed * aim_x) (the planner's loss_steer); 0: the aim-point MSE alone
 

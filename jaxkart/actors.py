@@ -81,6 +81,9 @@ class GameAIActor(Actor):
         return {"controller": self.name, "difficulty": self.difficulty}
 
 
+DRIFT_FROM = ("", "aim", "exact_aim")  # PolicyActor's drift: its output, or the coach's rule
+
+
 class PolicyActor(Actor):
     """A trained Decision Transformer (`jaxkart.policy.Policy`): its context holds the executed
     actions, and its return-to-go falls by each reward."""
@@ -88,16 +91,25 @@ class PolicyActor(Actor):
     name = "dt"
 
     def __init__(self, policy, description: dict | None = None,
-                 hold: tuple[int, int] | None = None):
+                 hold: tuple[int, int] | None = None, drift_from: str = ""):
         """hold=(H, C): the drift macro (controllers.DriftHold): a drift the DT starts is held
-        for H steps, then none for C; its context holds the drift as executed."""
+        for H steps, then none for C; its context holds the drift as executed.
+        drift_from: "" (its drift output), "aim": the coach's rule (controllers.coach_drifts)
+        on the aim point its aim head predicts (model.aim_head) and the kart's speed, or
+        "exact_aim": that rule on the exact aim point (privileged: a diagnostic of where the
+        DT's own onsets cost it, never a model's row or data); then the macro, if any."""
         self.policy = policy
         self.description = dict(description or {})
         self.hold = None if hold is None else controllers.DriftHold(*hold)
+        if drift_from not in DRIFT_FROM:
+            raise ValueError(f"drift_from must be one of {DRIFT_FROM}, not {drift_from!r}")
+        self.drift_from = drift_from
         if self.hold is not None:
             self.description.update(hold_steps=self.hold.hold_steps,
                                     cooldown_steps=self.hold.cooldown_steps)
-        self._own = self._out = None
+        if self.drift_from:
+            self.description["drift_from"] = drift_from
+        self._policy = self._own = self._out = None
 
     def reset(self, seed, target_return=None):
         self.policy.reset(target_return=target_return, seed=seed)
@@ -105,13 +117,23 @@ class PolicyActor(Actor):
             self.hold.reset()
 
     def act(self, obs, info):
-        self._own = self.policy.act(obs)
+        self._policy = self._own = self.policy.act(obs)
+        if self.drift_from:
+            if self.drift_from == "aim":
+                aim = self.policy.last_outputs.get("aim")
+                if aim is None:
+                    raise ValueError("drift_from='aim' needs a DT with an aim head "
+                                     "(--config.model.aim_head=True)")
+            else:
+                aim = info["aim"]
+            speed = float(np.linalg.norm(obs["velocity"]))
+            self._own = dict(self._own, drift=int(controllers.coach_drifts(aim[0], speed)))
         self._out = self._own if self.hold is None else self.hold(self._own)
         return self._out
 
     def observe(self, executed, reward):
-        if executed != self._own:  # a perturbation, the expert's step of a mixture, the hold
-            self.policy.override_action(executed)
+        if executed != self._policy:  # a perturbation, the expert's step of a mixture, the
+            self.policy.override_action(executed)  # hold, the drift from the aim
         if self.hold is not None and executed != self._out:
             self.hold.cancel()  # someone else acted: a drift it started was not executed
         self.policy.observe(reward)

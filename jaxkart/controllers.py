@@ -36,9 +36,16 @@ def coach_action(aim: np.ndarray, speed: float, drift: bool = True) -> dict:
     return {
         "steer": float(np.clip(math.tanh(speed * aim_x), -1.0, 1.0)),
         "acceleration": acceleration,
-        "drift": int(drift and (ax > 0.2 or (ax > 0.15 and speed > 15))),
+        "drift": int(drift and coach_drifts(aim_x, speed)),
         "brake": int(speed > 20 and ax > 0.4),
     }
+
+
+def coach_drifts(aim_x: float, speed: float) -> bool:
+    """The heuristic's drift rule: the aim point far enough to the side for the speed (also a
+    DT's drift onsets from its own predicted aim point, actors.PolicyActor(drift_from="aim"))."""
+    ax = abs(float(aim_x))
+    return ax > 0.2 or (ax > 0.15 and speed > 15)
 
 
 DRIFT_COOLDOWN_MAX = 20  # drift-hold exploration: steps without drift after a held one, U{0..20}

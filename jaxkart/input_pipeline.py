@@ -252,7 +252,7 @@ class SequenceSource(_LazyEpisodes):
                  embeddings: Mapping[str, np.ndarray] | str | None = None,
                  action_labels: str = "executed",
                  weights: Mapping[str, np.ndarray] | None = None,
-                 drift_onset_weight: float = 0.0):
+                 drift_onset_weight: float = 0.0, aim_points: bool = False):
         super().__init__(episodes)
         if not (drift_onset_weight >= 0 and math.isfinite(drift_onset_weight)):
             raise DataError(f"data.drift_onset_weight must be >= 0 (0: off), not "
@@ -269,13 +269,14 @@ class SequenceSource(_LazyEpisodes):
         self.action_labels = action_labels
         self.weights = weights
         self.drift_onset_weight = float(drift_onset_weight)
+        self.aim_points = bool(aim_points)  # also each step's aim_points [L, 2] (model.aim_head)
         self._drift_weights: dict[int, np.ndarray] = {}
 
     def __getstate__(self):
         return {"episodes": self.episodes, "windows": self.windows, "length": self.length,
                 "pad_side": self.pad_side, "embeddings": self.embeddings,
                 "action_labels": self.action_labels, "weights": self.weights,
-                "drift_onset_weight": self.drift_onset_weight}
+                "drift_onset_weight": self.drift_onset_weight, "aim_points": self.aim_points}
 
     def __setstate__(self, state):
         self.__init__(**state)
@@ -328,6 +329,8 @@ class SequenceSource(_LazyEpisodes):
                     int(meta.get("cooldown_steps", 0)), self.drift_onset_weight)
             example["drift_weights"] = padded(self._drift_weights[index][start:stop],
                                               np.float32)
+        if self.aim_points:
+            example["aim_points"] = padded(episode.array("aim_points")[start:stop], np.float32)
         return example
 
 
@@ -590,7 +593,10 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")
     make = lambda episodes, windows, weights=None: SequenceSource(  # noqa: E731
         episodes, windows, length, config.data.pad_side, embeddings, config.data.action_labels,
-        weights, config.data.get("drift_onset_weight", 0.0))
+        weights, config.data.get("drift_onset_weight", 0.0), bool(config.model.aim_head))
+    if config.model.aim_head:
+        require_array(train_episodes + val_episodes, "aim_points",
+                      "model.aim_head learns the exact aim point of every step")
     weights = None
     if config.data.advantage_horizon > 0:  # training steps only: validation stays unweighted
         weights = advantage_weights(train_episodes, config.data.advantage_horizon,

@@ -72,6 +72,9 @@ def default_model_config() -> ml_collections.ConfigDict:
     # carry (their fixed_actions value instead), e.g. ("drift",): the DT then decides them from
     # the states and returns, and cannot copy its last drift (the copycat shortcut)
     c.frozen_encoder = False  # the DT takes precomputed `image_embeddings` [B, T, 128]
+    c.aim_head = False  # also predict each step's exact aim point (x, y) from its state token,
+    # an auxiliary target (loss.weights.aim; the store's aim_points); the policy may then start
+    # its drifts by the coach's rule on it (#drift_from_aim=1)
     c.attention_block = 300  # causal self-attention in query blocks of this many tokens
     # (jaxkart.attention: skips the masked half of the products, hand-written backward; same
     # results up to float rounding); 0: plain masked einsum attention
@@ -362,7 +365,8 @@ class DecisionTransformer(nn.Module):
       timesteps       int32   [B, T]
       mask            bool    [B, T]     True = real step; padding anywhere (start or end)
     and outputs (predictions of a_t from the tokens up to s_t): steer (tanh), acceleration
-    (sigmoid), drift_logit, brake_logit, each float32 [B, T].
+    (sigmoid), drift_logit, brake_logit, each float32 [B, T]; with config.aim_head also aim
+    float32 [B, T, 2] (the exact aim point of step t, tanh).
 
     With frozen_encoder, the model has no encoder variables of its own: training feeds
     `image_embeddings`. Given `images` instead (the policy), it encodes them in eval mode with an
@@ -386,6 +390,8 @@ class DecisionTransformer(nn.Module):
         self.blocks = [TransformerBlock(cfg, name=f"block{i}") for i in range(cfg.n_layers)]
         self.final_ln = nn.LayerNorm(epsilon=1e-5)
         self.action_head = nn.Dense(len(ACTION_NAMES), kernel_init=_dense_init)
+        if cfg.aim_head:
+            self.aim_head = nn.Dense(2, kernel_init=_dense_init)
 
     # -- state embeddings --------------------------------------------------------------------
 
@@ -444,10 +450,15 @@ class DecisionTransformer(nn.Module):
         return self.action_embed(self.action_inputs(actions)) + self._time(timesteps)
 
     def _outputs(self, hidden):
-        """Hidden states of state tokens [..., D] -> the four action outputs [...]."""
-        y = self.action_head(self.final_ln(hidden))
-        return {"steer": jnp.tanh(y[..., 0]), "acceleration": nn.sigmoid(y[..., 1]),
-                "drift_logit": y[..., 2], "brake_logit": y[..., 3]}
+        """Hidden states of state tokens [..., D] -> the four action outputs [...] (and with
+        aim_head the aim point [..., 2], tanh)."""
+        hidden = self.final_ln(hidden)
+        y = self.action_head(hidden)
+        out = {"steer": jnp.tanh(y[..., 0]), "acceleration": nn.sigmoid(y[..., 1]),
+               "drift_logit": y[..., 2], "brake_logit": y[..., 3]}
+        if self.config.aim_head:
+            out["aim"] = jnp.tanh(self.aim_head(hidden))
+        return out
 
     # -- training forward --------------------------------------------------------------------
 

@@ -66,11 +66,23 @@ def _action_dict(packed: np.ndarray) -> dict:
             "drift": int(packed[2] > 0.5), "brake": int(packed[3] > 0.5)}
 
 
+RAW_OUTPUTS = ("steer", "acceleration", "drift_logit", "brake_logit")
+
+
 def _pack(action, outputs):
-    """[8]: the executed action (4) then the raw outputs (steer, accel, drift/brake logits)."""
-    raw = jnp.stack([outputs["steer"], outputs["acceleration"], outputs["drift_logit"],
-                     outputs["brake_logit"]], axis=-1)
-    return jnp.concatenate([action, raw], axis=-1)[0]
+    """[8]: the executed action (4) then the raw outputs (steer, accel, drift/brake logits);
+    [10] with an aim head: then its aim point (x, y)."""
+    raw = jnp.stack([outputs[name] for name in RAW_OUTPUTS], axis=-1)
+    parts = [action, raw] + ([outputs["aim"]] if "aim" in outputs else [])
+    return jnp.concatenate(parts, axis=-1)[0]
+
+
+def _raw_outputs(packed: np.ndarray) -> dict:
+    """A packed step result -> its raw outputs (`last_outputs`): floats, "aim" a [2] list."""
+    out = dict(zip(RAW_OUTPUTS, packed[4:8].tolist(), strict=True))
+    if len(packed) > 8:
+        out["aim"] = packed[8:10].tolist()
+    return out
 
 
 def _frame_batch(model_config, image, velocity, rotation):
@@ -204,8 +216,7 @@ class Policy:
             np.asarray(obs["velocity"], np.float32), np.asarray(obs["rotation"], np.float32),
             np.float32(self.returns_to_go), np.int32(self.t), _drift_threshold(self))
         packed = np.asarray(packed)
-        self.last_outputs = dict(zip(("steer", "acceleration", "drift_logit", "brake_logit"),
-                                     packed[4:].tolist(), strict=True))
+        self.last_outputs = _raw_outputs(packed)
         self.t += 1
         return _action_dict(packed)
 

@@ -47,7 +47,9 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     outputs: the DT's dict of [B, T]; batch["actions"] [B, T, 4], batch["mask"] [B, T], and
     optionally batch["loss_weights"] [B, T] (then the count is the sum of the weights) and
     batch["drift_weights"] [B, T] (the drift loss's own, data.drift_onset_weight).
-    MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1}).
+    MSE for steer and acceleration, BCE-with-logits for drift and brake (targets in {0, 1});
+    "aim" (model.aim_head): the squared error of outputs["aim"] [B, T, 2] against
+    batch["aim_points"], the mean of x and y.
     """
     mask = batch["mask"].astype(bool)
     # The targets: the executed actions, or the coach's labels (data.action_labels).
@@ -59,6 +61,8 @@ def dt_loss_sums(outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
                                                             actions[..., 2]),
         "brake": lambda: optax.sigmoid_binary_cross_entropy(outputs["brake_logit"],
                                                             actions[..., 3]),
+        "aim": lambda: jnp.mean(jnp.square(outputs["aim"]
+                                           - batch["aim_points"].astype(jnp.float32)), axis=-1),
     }
     # Per-step weights (data.advantage_horizon), else 1: a weighted mean over the real steps.
     weights = jnp.where(mask, batch.get("loss_weights", jnp.ones(mask.shape)).astype(jnp.float32),
@@ -187,8 +191,9 @@ class DecisionTransformerTask(Task):
         return batch
 
     def loss_weights(self, config):
-        return tuple((name, float(config.loss.weights[name])) for name in models.ACTION_NAMES
-                     if name in config.model.predict)
+        out = tuple((name, float(config.loss.weights[name])) for name in models.ACTION_NAMES
+                    if name in config.model.predict)
+        return out + ((("aim", float(config.loss.weights.aim)),) if config.model.aim_head else ())
 
     def loss_sums(self, config):
         return functools.partial(dt_loss_sums,

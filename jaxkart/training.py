@@ -343,6 +343,11 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
         if frozen and "encoder" in loaded["params"]:
             encoder = _encoder_variables(loaded, config.init_from)
             loaded = _without_encoder(loaded)
+        if "aim_head" in variables["params"] and "aim_head" not in loaded["params"]:
+            logging.info("init_from=%s has no aim head: model.aim_head starts fresh",
+                         config.init_from)
+            loaded = {**loaded, "params": {**loaded["params"],
+                                           "aim_head": variables["params"]["aim_head"]}}
         checkpoints.require_same_structure(
             variables, loaded, f"the best checkpoint of init_from={config.init_from}")
         variables = loaded

@@ -61,6 +61,18 @@ def random_batch(cfg, b, t, seed=0):
 TINY_IMAGES = (24, 32, 3)  # the frames of the tiny training tests
 
 
+def save_best_checkpoint(workdir, variables, config):
+    """Writes `variables` as the best checkpoint (step 1) of a training workdir: a model to
+    start from (init_from) or to evaluate."""
+    from jaxkart import checkpoints
+
+    saved = checkpoints.Checkpoints(workdir)
+    saved.save_best(1, variables, config, 0.5)
+    saved.wait()
+    saved.close()
+    return workdir
+
+
 def tiny_dt_config(store, **train):
     """The shared tiny DT training config on TINY_IMAGES frames: whole episodes padded to 16
     steps, batch 2 (the tests that use it share their compiled steps)."""

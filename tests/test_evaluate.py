@@ -456,6 +456,13 @@ def test_paired_compares_run_by_run_with_the_coaches(tmp_path):
     table = table_rows((tmp_path / "results.md").read_text(), "## Paired with the coaches")
     assert table == [["dt", "coach", "5", "3", "1", "1", "-2", "-2.40",
                       f"{report.sign_test_p(3, 1):.3g}"]]
+    # the coach with the drift macro is a reference too (the line a macro DT imitates)
+    macro = [dict(_record("coach_macro", i, s - 10, 0.0, True, 0), kind="coach_macro")
+             for i, s in enumerate(coach)]
+    rows = report.paired(records + macro)
+    assert [(r["controller"], r["reference"]) for r in rows] == [
+        ("dt", "coach"), ("coach_macro", "coach"), ("coach", "coach_macro"), ("dt", "coach_macro")]
+    assert (rows[-1]["faster"], rows[-1]["slower"]) == (0, 5)
 
 
 def test_drift_share_counts_the_executed_drift_steps(tmp_path):

@@ -137,6 +137,46 @@ def test_rounds_chain_and_never_use_evaluation_seeds():
         f"#drift_threshold={stages_module.MACRO_THRESHOLD:g}")
 
 
+def test_the_end_to_end_macro_dt_starts_from_the_multi_track_dt_on_the_macro_coachs_laps():
+    from configs.lighthouse import dt, e2e_macro, paths
+    from configs.tracks import end_to_end
+
+    stages = {s["name"]: s for s in experiment.load_stages("configs/lighthouse/e2e_macro.py")}
+    names = list(stages)
+    train = stages["drift_e2e_macro"]
+    args = train["args"]
+    assert f"--config.data.store={paths.HOLD_MACRO},{paths.HOLD_START}" in args
+    assert "--config.model.frozen_encoder=False" in args  # the encoder trains
+    # from the multi-track DT's last stage, which the same file trains first (from nothing)
+    init = f"{end_to_end.R}/{end_to_end.STAGES[-1][0]}"
+    assert f"--config.init_from={init}" in args
+    assert names.index(end_to_end.STAGES[-1][0]) < names.index("drift_e2e_macro")
+    assert stages[end_to_end.STAGES[-1][0]]["workdir"] == init
+    for store in ("collect_hold_macro", "collect_hold_macro_start"):
+        assert names.index(store) < names.index("drift_e2e_macro")
+    # screened on seeds no evaluation uses, with the macro, before any protocol row
+    screen = stages["screen_e2e_macro"]["args"]
+    assert screen[screen.index("--base_seed") + 1] == "9000"
+    rows = screen[screen.index("--controllers") + 1].split(",")
+    hold, cooldown = dt.MACRO
+    assert [r for r in rows if r.startswith("DriftModel")] == [
+        f"DriftModel_e2e_macro_t{t}=dt:{e2e_macro.R}#target={t}#hold={hold}#cooldown={cooldown}"
+        for t in e2e_macro.TARGETS]
+    # the protocol only after the screen, at the target it picked; each training seed alike
+    assert names.index("screen_e2e_macro") < min(
+        names.index(n) for n, s in stages.items() if s["run"] == "evaluate" and n != "screen_e2e_macro")
+    for seed in e2e_macro.SEEDS:
+        suffix = f"_s{seed}" if seed else ""
+        args = stages[f"drift_e2e_macro{suffix}"]["args"]
+        assert f"--config.seed={seed}" in args and f"--config.data.shuffle_seed={seed}" in args
+        assert stages[f"drift_e2e_macro{suffix}"]["workdir"] == e2e_macro.workdir(seed)
+        assert [a for a in args if "seed" not in a] == [a for a in train["args"] if "seed" not in a]
+        rows = stages[f"eval_e2e_macro{suffix}"]["args"][1].split(",")
+        assert rows[-1] == (f"DriftModel_e2e_macro_s{seed}=dt:{e2e_macro.workdir(seed)}"
+                            f"#target={e2e_macro.PICKED}#hold={hold}#cooldown={cooldown}")
+    assert len({e2e_macro.workdir(seed) for seed in e2e_macro.SEEDS}) == len(e2e_macro.SEEDS)
+
+
 def test_the_macro_recipes_train_each_family_and_seed_alike():
     """The other macro recipes' data and stores; DriftModel, FullModel and BC of each seed of
     the final recipe: the same data, steps, start and seed; BC differs from the FullModel in
@@ -162,6 +202,14 @@ def test_the_macro_recipes_train_each_family_and_seed_alike():
     for recipe in dt.RECIPES:
         assert f"DriftModel_{recipe}_s0=dt:runs/closed_loop/drift_{recipe}_s0#" in stages[
             f"eval_drift_{recipe}_s0"]["args"][1]
+    # The aim recipe: the start recipe's data with an aim head, played both ways.
+    aim = load_config(stages["drift_aim_s0"]["config"])
+    assert aim.model.aim_head and not first.model.aim_head
+    assert aim.data.store == first.data.store and aim.train.steps == first.train.steps
+    rows = stages["eval_drift_aim_s0"]["args"][1].split(",")
+    assert [r.split("=", 1)[0] for r in rows if "drift_aim_s0" in r] == [
+        "DriftModel_aim_s0", "DriftModel_aimrule_s0"]
+    assert "#drift_from_aim=1" in rows[-1] and "#drift_from_aim" not in rows[-2]
     # The final recipe: the macro lane's round 0, per family and seed.
     configs = {}
     for family in dt.FINAL_FAMILIES:

@@ -96,40 +96,52 @@ def test_more_laps_of_a_track_take_new_seeds_and_their_own_store():
     assert "--base_seed" not in screens[-1]  # the protocol (seeds 1234+) after the screens
 
 
-def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_one():
+@pytest.mark.parametrize("name", ["end_to_end", "five_tracks"])
+def test_the_end_to_end_dt_trains_on_its_tracks_only_and_meets_every_held_out_one(name):
+    import importlib
+
     from configs.tracks import collect, end_to_end, split
 
-    stages = experiment.load_stages("configs/tracks/end_to_end.py")
-    [dt, *more] = [s for s in stages if s["run"] == "train" and s["workdir"].startswith(end_to_end.R)]
+    config = importlib.import_module(f"configs.tracks.{name}")
+    tag = "5" if name == "five_tracks" else ""
+    stages = experiment.load_stages(f"configs/tracks/{name}.py")
+    trains = [s for s in stages if s["run"] == "train"]
+    [dt, *more] = [s for s in trains if s["workdir"].startswith(config.R)]
     [store] = [a for a in dt["args"] if a.startswith("--config.data.store=")]
-    assert store.split("=", 1)[1].split(",") == [collect.store(f"{t}_x5")
-                                                 for t in end_to_end.TRACKS]
-    # each training stage on the same stores, from the one before
-    assert [s["name"] for s in [dt, *more]] == [n for n, _ in end_to_end.STAGES]
+    assert store.split("=", 1)[1].split(",") == [collect.store(f"{t}_x5") for t in config.TRACKS]
+    # each training stage on the same stores, from the one before; the first from a model that
+    # an earlier stage of the same file trains (so the command runs from nothing)
+    assert [s["name"] for s in [dt, *more]] == [n for n, _ in config.STAGES]
     for before, stage in zip([dt, *more][:-1], more, strict=True):
         assert store in stage["args"]
         assert f"--config.init_from={before['workdir']}" in stage["args"]
-    assert set(end_to_end.TRACKS) <= set(split.TRAIN)
+    earlier = [s["workdir"] for s in trains[:trains.index(dt)]]
+    assert any(f"--config.init_from={w}" in dt["args"] for w in earlier)
+    assert set(config.TRACKS) <= set(split.TRAIN)
     collected = {s["config"].split(":")[1] for s in stages if s["run"] == "collect"}
-    assert collected == {f"{t}_x5" for t in end_to_end.TRACKS}
+    assert {f"{t}_x5" for t in config.TRACKS} <= collected
+    assert collected <= {f"{t}_x5" for t in split.TRAIN}
     # Every held-out track is evaluated with the protocol (seeds 1234+), never screened or
     # collected; the training tracks are screened on seeds 9000+ before their protocol.
     assert sorted(end_to_end.HELD_OUT) == sorted(split.HELD_OUT)
     evals = {s["name"]: s["args"] for s in stages if s["run"] == "evaluate"}
     for track in split.HELD_OUT:
-        args = evals[f"heldout_{track}"]
+        args = evals[f"heldout{tag}_{track}"]
         assert args[args.index("--track") + 1] == track and "--base_seed" not in args
         assert args[args.index("--runs") + 1] == "20"
-    screened = {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen_")}
-    assert screened == set(end_to_end.TRACKS)
-    assert all(evals[f"screen_{t}"][evals[f"screen_{t}"].index("--base_seed") + 1] == "9000"
-               for t in end_to_end.TRACKS)
+    screened = {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen")}
+    assert screened == set(config.TRACKS)
+    assert all(evals[f"screen{tag}_{t}"][evals[f"screen{tag}_{t}"].index("--base_seed") + 1]
+               == "9000" for t in config.TRACKS)
     names = [s["name"] for s in stages]
-    last = names.index(end_to_end.STAGES[-1][0])
-    assert last < min(names.index(n) for n in evals) and names[-1] == "report"
-    # the protocol plays the last stage's model
-    assert all(f"dt:{end_to_end.R}/{end_to_end.STAGES[-1][0]}#" in evals[f"eval_{t}"][1]
-               for t in end_to_end.TRACKS)
+    last = names.index(config.STAGES[-1][0])
+    assert last < min(names.index(n) for n in evals) and names[-1] == f"report{tag}"
+    # the protocol plays the last stage's model, and the report names the training tracks
+    assert all(f"dt:{config.R}/{config.STAGES[-1][0]}#" in evals[f"eval{tag}_{t}"][1]
+               for t in config.TRACKS)
+    report = stages[-1]["args"]
+    assert report[report.index("--train") + 1] == ",".join(config.TRACKS)
+    assert report[report.index("--evals") + 1] == f"{config.R}/eval"
 
 
 def test_the_models_join_every_tracks_evaluation_rgb_first():

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_IMAGES, tiny_dt_config, write_synthetic_store
+from conftest import TINY_IMAGES, save_best_checkpoint, tiny_dt_config, write_synthetic_store
 
 from configs import default
 from jaxkart import checkpoints, input_pipeline, models, training
@@ -370,10 +370,7 @@ def test_init_from_grows_the_timestep_table_as_the_old_model_clipped(store, tmp_
     config = tiny_config(store)
     config.model.max_timestep = 20
     variables = training.init_variables(config, jax.random.PRNGKey(3))
-    saved = checkpoints.Checkpoints(tmp_path / "short")
-    saved.save_best(1, variables, config, 0.5)
-    saved.wait()
-    saved.close()
+    save_best_checkpoint(tmp_path / "short", variables, config)
     old = np.asarray(variables["params"]["timestep_embed"]["embedding"])
 
     longer = tiny_config(store)
@@ -397,18 +394,31 @@ def test_init_from_grows_the_timestep_table_as_the_old_model_clipped(store, tmp_
         training.initial_variables(shorter, jax.random.PRNGKey(4))
 
 
+def _started_from_a_saved_model(store, tmp_path, seed, **model):
+    """(config, variables) of a saved tiny DT, and (config, variables) of a tiny DT with the
+    `model` fields changed that starts from it (init_from)."""
+    config = tiny_config(store)
+    variables = training.init_variables(config, jax.random.PRNGKey(seed))
+    save_best_checkpoint(tmp_path / "saved", variables, config)
+    new = tiny_config(store)
+    new.model.update(model)
+    new.init_from = str(tmp_path / "saved")
+    grown, _ = training.initial_variables(new, jax.random.PRNGKey(seed + 1))
+    return config, variables, new, grown
+
+
+def test_init_from_a_model_without_an_aim_head_starts_a_fresh_one(store, tmp_path):
+    _, variables, _, grown = _started_from_a_saved_model(store, tmp_path, 3, aim_head=True)
+    assert "aim_head" in grown["params"] and "aim_head" not in variables["params"]
+    for a, b in zip(jax.tree.leaves(grown["params"]["action_head"]),
+                    jax.tree.leaves(variables["params"]["action_head"]), strict=True):
+        np.testing.assert_array_equal(a, b)  # the rest is the checkpoint's
+
+
 def test_init_from_an_rgb_model_starts_a_grayscale_one_that_sees_gray_frames_alike(store,
                                                                                    tmp_path):
-    config = tiny_config(store)
-    variables = training.init_variables(config, jax.random.PRNGKey(5))
-    saved = checkpoints.Checkpoints(tmp_path / "rgb")
-    saved.save_best(1, variables, config, 0.5)
-    saved.wait()
-    saved.close()
-    gray = tiny_config(store)
-    gray.model.grayscale = True
-    gray.init_from = str(tmp_path / "rgb")
-    grown, _ = training.initial_variables(gray, jax.random.PRNGKey(6))
+    config, variables, gray, grown = _started_from_a_saved_model(store, tmp_path, 5,
+                                                                 grayscale=True)
     assert grown["params"]["encoder"]["stem_conv"]["kernel"].shape[-2] == 1
     # On a frame whose channels are equal, the grayscale encoder's embedding is the RGB one's.
     rng = np.random.default_rng(0)

@@ -71,7 +71,10 @@ ONSET_WEIGHT), so the random cooldowns of the first two sets no longer teach the
 drift. "full": the FullModel (its acceleration learned as well); "bc": its behaviour-cloning
 control, the same network, data, steps and seed with every return input zero
 (model.condition_on_return=False). All drive with the macro (dt.MACRO). Neither beat
-drift_macro (session 14, docs/closed_loop.md).
+drift_macro (session 14, docs/closed_loop.md). "aim": "start" with an aim head (model.aim_head:
+the DT learns each step's exact aim point too, as an auxiliary target), so that it may start
+its drifts by the coach's rule on the aim point it predicts (#drift_from_aim=1): the
+heuristic's own input for its onsets, which the drift output did not learn from the frames.
 "full_macro[N][_sS]": the same for the FullModel (its acceleration learned as well; the
 rollouts of its rounds: dagger_collect.py:ftmN). "bc_macro[_sS]": the FullModel's
 behaviour-cloning control, round 0 only: the same network, data, steps and seed with every
@@ -136,10 +139,13 @@ def final_workdir(family: str, seed: int) -> str:
 FINAL_FAMILIES = ("drift", "full", "bc")  # the recipes' models: DriftModel, FullModel, BC
 FINAL_ROWS = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
 ONSET_WEIGHT = 5.0  # data.drift_onset_weight of the "onset" recipe
-# The macro recipes (stage <family>_<recipe>_sS): the stores, the drift onset weight (0: off).
+# The macro recipes (stage <family>_<recipe>_sS): the stores, the drift onset weight (0: off),
+# and whether the DT learns the exact aim point too (model.aim_head).
 RECIPES = {
-    "start": ((paths.HOLD_MACRO, paths.HOLD_START), 0.0),
-    "onset": ((paths.HOLD, paths.HOLD_FOCUS, paths.HOLD_MACRO, paths.HOLD_START), ONSET_WEIGHT),
+    "start": ((paths.HOLD_MACRO, paths.HOLD_START), 0.0, False),
+    "onset": ((paths.HOLD, paths.HOLD_FOCUS, paths.HOLD_MACRO, paths.HOLD_START), ONSET_WEIGHT,
+              False),
+    "aim": ((paths.HOLD_MACRO, paths.HOLD_START), 0.0, True),
 }
 
 
@@ -198,11 +204,12 @@ def get_config(arg="drift_k60"):
     name, seed = seeded(arg)
     family, _, recipe = name.partition("_")
     if family in FINAL_FAMILIES and recipe in RECIPES:
-        stores, onset_weight = RECIPES[recipe]
+        stores, onset_weight, aim_head = RECIPES[recipe]
         config = paths.set_fields(config, seed=seed, data__shuffle_seed=seed,
                                   data__store=",".join(stores), init_from=SHIPPED,
                                   train__steps=2000, data__upweight_fraction=0.1,
-                                  data__upweight=3, data__drift_onset_weight=onset_weight)
+                                  data__upweight=3, data__drift_onset_weight=onset_weight,
+                                  model__aim_head=aim_head)
         if family in ("full", "bc"):  # the FullModel: its acceleration learned too
             config.model.predict = ("steer", "acceleration", "drift")
         if family == "bc":

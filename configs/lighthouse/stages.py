@@ -163,14 +163,17 @@ def macro_expert_row() -> str:
 FINAL_SEEDS = (0, 1, 2)
 
 
-def recipe_row(family: str, recipe: str, seed: int, name: str | None = None) -> str:
+def recipe_row(family: str, recipe: str, seed: int, name: str | None = None,
+               from_aim: bool = False) -> str:
     """A macro recipe's row (dt.RECIPES) of a family (dt.FINAL_FAMILIES) and training seed:
     <DriftModel|FullModel|BC>_<name or recipe>_s<S>, driving with the drift macro at the
-    drift-hold target."""
+    drift-hold target; from_aim: its drifts started by the coach's rule on its predicted aim
+    point (a recipe with an aim head), the row <...>_<name or recipe>rule_s<S>."""
     hold, cooldown = dt.MACRO
-    return (f"{dt.FINAL_ROWS[family]}_{name or recipe}_s{seed}="
+    return (f"{dt.FINAL_ROWS[family]}_{name or recipe}{'rule' if from_aim else ''}_s{seed}="
             f"dt:{dt.recipe_workdir(family, recipe, seed)}"
-            f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
+            f"#target={HOLD_TARGET:g}" + ("#drift_from_aim=1" if from_aim else "")
+            + f"#hold={hold}#cooldown={cooldown}")
 
 
 def final_row(family: str, seed: int) -> str:
@@ -182,11 +185,12 @@ def final_row(family: str, seed: int) -> str:
 
 
 def recipe_lane():
-    """Two other macro recipes (dt.py:<family>_<recipe>_sS), measured on the DriftModel of
+    """The other macro recipes (dt.py:<family>_<recipe>_sS), measured on the DriftModel of
     seed 0: the coach's laps driven with the drift macro (configs/collect_hold_macro.py, and
-    from perturbed starts: collect_hold_macro_start.py), and ("onset") all four hold sets with
-    the drift loss as the macro's decision; each beside the coach with the macro itself
-    (coach_macro, a reference line)."""
+    from perturbed starts: collect_hold_macro_start.py), ("onset") all four hold sets with
+    the drift loss as the macro's decision, and ("aim") the first with an aim head, played
+    with its own drift output and with its drifts from its predicted aim point; each beside
+    the coach with the macro itself (coach_macro, a reference line)."""
     out = [dict(name="collect_drift_hold", run="collect", config="configs/collect_drift_hold.py"),
            dict(name="collect_hold_focus", run="collect", config="configs/collect_hold_focus.py"),
            dict(name="collect_hold_macro", run="collect", config="configs/collect_hold_macro.py"),
@@ -197,8 +201,14 @@ def recipe_lane():
                      config=f"configs/lighthouse/dt.py:drift_{recipe}_s0",
                      workdir=dt.recipe_workdir("drift", recipe, 0)),
                 evaluation(f"eval_drift_{recipe}_s0",
-                           ["coach_macro", recipe_row("drift", recipe, 0)])]
+                           ["coach_macro", *_recipe_rows("drift", recipe, 0)])]
     return out
+
+
+def _recipe_rows(family: str, recipe: str, seed: int) -> list[str]:
+    """A recipe's rows: its own drift output, and with an aim head its drifts from the aim."""
+    return [recipe_row(family, recipe, seed)] + (
+        [recipe_row(family, recipe, seed, from_aim=True)] if dt.RECIPES[recipe][2] else [])
 
 
 def final_lane(seeds=FINAL_SEEDS):
@@ -220,7 +230,7 @@ def final_lane(seeds=FINAL_SEEDS):
 
 
 def final_rows(seeds=FINAL_SEEDS) -> list[str]:
-    return ([recipe_row("drift", recipe, 0) for recipe in dt.RECIPES]
+    return ([row for recipe in dt.RECIPES for row in _recipe_rows("drift", recipe, 0)]
             + [final_row(family, seed) for family in dt.FINAL_FAMILIES for seed in seeds])
 
 

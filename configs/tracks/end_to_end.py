@@ -22,9 +22,7 @@ TRACKS = split.TRAIN[:3]  # lighthouse, zengarden, snowtuxpeak
 HELD_OUT = ("olivermath", "minigolf", "snowmountain", "mines", "xr591", "cornfield_crossing",
             "gran_paradiso_island", "stk_enterprise", "ravenbridge_mansion", "volcano_island",
             "black_forest")
-STORES = ",".join(collect.store(f"{t}_x5") for t in TRACKS)
 R = "runs/tracks/end_to_end"
-NAME = f"DriftModel_{len(TRACKS)}tracks"
 TARGET = f"#target_per_metre={evaluate_models.TARGET_PER_METRE}"
 # Each stage trains on from the one before (a new cosine schedule); the screen plays each, the
 # protocol the last. Session 16: after "dt" (1,200 steps) the DT lapped lighthouse 10 of 10
@@ -44,27 +42,44 @@ def _evaluate(name: str, track: str, controllers: str, runs: int, out: str, *ext
                       "--out", out, *extra])
 
 
-def stages():
-    model = f"{NAME}=dt:{R}/{STAGES[-1][0]}{TARGET}"
+def plan(tracks, stages_, r, init, tag="", include=None) -> list[dict]:
+    """Collect `tracks`' stores, train `stages_` on all of them (the first from `init`), screen
+    every stage, then the protocol on the training tracks and on HELD_OUT, and the report to
+    results/tracks/<basename of r>. `tag` ends every stage name but the collections', so that
+    two plans can share one experiment file; `include` (stage names) the collections to skip
+    (already in that file)."""
+    name = f"DriftModel_{len(tracks)}tracks"
+    stores = ",".join(collect.store(f"{t}_x5") for t in tracks)
+    model = f"{name}=dt:{r}/{stages_[-1][0]}{TARGET}"
     baselines = "coach,coach_drift,ai"
-    out = [_volume(f"collect_{volume.TRACK}_x5"), _volume("end_to_end")]
-    out += [dict(name=f"collect_{t}_x5", run="collect", config=f"configs/tracks/collect.py:{t}_x5")
-            for t in TRACKS if t != volume.TRACK]
-    init = f"{volume.R}/end_to_end"
-    for stage, steps in STAGES:
+    out = [dict(name=f"collect_{t}_x5", run="collect", config=f"configs/tracks/collect.py:{t}_x5")
+           for t in tracks if f"collect_{t}_x5" not in (include or ())]
+    for stage, steps in stages_:
         out.append(volume.train(stage, *volume.END_TO_END, f"--config.train.steps={steps}",
                                 "--config.train.eval_every=300",
-                                "--config.train.checkpoint_every=100", workdir=f"{R}/{stage}",
-                                store=STORES, init_from=init))
-        init = f"{R}/{stage}"
-    screened = ",".join(f"{NAME}_{stage}=dt:{R}/{stage}{TARGET}" for stage, _ in STAGES)
-    out += [_evaluate(f"screen_{t}", t, f"{baselines},{screened}", 10, f"{R}/screen/{t}",
-                      "--base_seed", "9000") for t in TRACKS]
-    out += [_evaluate(f"eval_{t}", t, f"{baselines},{model}", 20, f"{R}/eval/{t}")
-            for t in TRACKS]
+                                "--config.train.checkpoint_every=100", workdir=f"{r}/{stage}",
+                                store=stores, init_from=init))
+        init = f"{r}/{stage}"
+    screened = ",".join(f"{name}_{stage}=dt:{r}/{stage}{TARGET}" for stage, _ in stages_)
+    out += [_evaluate(f"screen{tag}_{t}", t, f"{baselines},{screened}", 10, f"{r}/screen/{t}",
+                      "--base_seed", "9000") for t in tracks]
+    out += [_evaluate(f"eval{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
+            for t in tracks]
     # Tracks it never saw: the protocol alone (no screen: nothing is chosen on them).
-    out += [_evaluate(f"heldout_{t}", t, f"{baselines},{model}", 20, f"{R}/eval/{t}")
+    out += [_evaluate(f"heldout{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
             for t in HELD_OUT]
-    return out + [dict(name="report", run="report", module="jaxkart.track_report",
-                       args=["--evals", f"{R}/eval", "--out", "results/tracks/end_to_end",
-                             "--train", ",".join(TRACKS)])]
+    return out + [dict(name=f"report{tag}", run="report", module="jaxkart.track_report",
+                       args=["--evals", f"{r}/eval", "--out",
+                             f"results/tracks/{r.rsplit('/', 1)[-1]}",
+                             "--train", ",".join(tracks)])]
+
+
+def training() -> list[dict]:
+    """What the DT of this file needs before its screens: its stores and its stages."""
+    return [s for s in stages() if s["run"] in ("collect", "train")]
+
+
+def stages():
+    first = [_volume(f"collect_{volume.TRACK}_x5"), _volume("end_to_end")]
+    return first + plan(TRACKS, STAGES, R, f"{volume.R}/end_to_end",
+                        include=[s["name"] for s in first])

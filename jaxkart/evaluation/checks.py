@@ -82,6 +82,10 @@ def check_dt(spec: ControllerSpec, protocol: Protocol) -> ControllerSpec:
         raise EvaluationError(
             f"controller {spec.name!r}: the model's max_timestep {model_config.max_timestep} "
             f"is below --max_steps {protocol.max_steps}; evaluate with a shorter time limit")
+    if spec.drift_from == "aim" and not model_config.aim_head:
+        raise EvaluationError(
+            f"controller {spec.name!r}: #drift_from_aim=1 needs a DT with an aim head; "
+            f"{spec.workdir} has none (train one with --config.model.aim_head=True)")
 
     def trace():
         _check_model_runs(model_config, variables)

@@ -65,7 +65,8 @@ def make_actor(spec: ControllerSpec, protocol: Protocol):
                                     drift_threshold=spec.drift_threshold or 0.0,
                                     drift_sample=spec.drift_sample)
         hold = (spec.hold_steps, spec.cooldown_steps) if spec.hold_steps else None
-        return actors.PolicyActor(pol, {"workdir": spec.workdir}, hold=hold)
+        return actors.PolicyActor(pol, {"workdir": spec.workdir}, hold=hold,
+                                  drift_from=spec.drift_from)
     if spec.kind == "planner":
         from jaxkart import checkpoints, planner  # lazily: only planner workers need JAX
 

@@ -18,11 +18,13 @@ Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaselin
 macro, controllers.DRIFT_MACRO: each drift it starts held 16 steps, then none for 6; a reference
 line for the DTs that drive with it, not the paper's), "ai" (the game's AI), any number of
 Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
-[#drift_sample=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
+[#drift_sample=1][#drift_from_aim=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
 --target_return; for a sweep, one name per target; L: it drifts when its drift logit exceeds L,
 not 0; drift_sample=1: it drifts with its predicted probability, each step a draw seeded by the
-run's seed; hold=H: each drift it starts is held H steps, then none for C, default 0: the drift
-macro of controllers.DriftHold), and
+run's seed; drift_from_aim=1, for a DT with an aim head (model.aim_head): it drifts by the coach's
+rule on the aim point it predicts, not by its drift output (drift_from_exact_aim=1: on the exact
+aim point, privileged: a diagnostic of what its own onsets cost); hold=H: each drift it starts is held
+H steps, then none for C, default 0: the drift macro of controllers.DriftHold), and
 aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
@@ -51,14 +53,14 @@ BUILTIN_CONTROLLERS = {
 }
 CONTROLLER_HELP = ("use coach, coach_drift, coach_macro, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
-                   "[#drift_threshold=L][#drift_sample=1][#hold=H[#cooldown=C]] or "
+                   "[#drift_threshold=L][#drift_sample=1][#drift_from_aim=1][#hold=H[#cooldown=C]] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 # "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
 # many times the track's lap length (times the laps), for a model that drives many tracks.
 DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample", "hold",
-              "cooldown")
+              "cooldown", "drift_from_aim", "drift_from_exact_aim")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -84,6 +86,8 @@ class ControllerSpec:
     drift_sample: bool = False  # dt: drift with its predicted probability (seeded draws)
     hold_steps: int = 0  # dt, coach_macro: each drift it starts held this many steps (0: none)
     cooldown_steps: int = 0  # dt, coach_macro, with hold_steps: then no drift for this many
+    drift_from: str = ""  # dt: "aim" (with an aim head): drift by the coach's rule on its
+    # predicted aim; "exact_aim": on the exact one (privileged, a diagnostic); "": its output
 
     @property
     def render(self) -> bool:
@@ -122,6 +126,8 @@ class ControllerSpec:
             out["drift_sample"] = True
         if self.hold_steps:
             out.update(hold_steps=self.hold_steps, cooldown_steps=self.cooldown_steps)
+        if self.drift_from:
+            out["drift_from"] = self.drift_from
         return out
 
     def effective_target_return(self, protocol: Protocol) -> float:
@@ -154,12 +160,14 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
         if number is None or not np.isfinite(number):
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
                                   f"target_per_metre=<a number>, drift_threshold=<a number>, "
-                                  f"drift_sample=1, hold=<steps> or cooldown=<steps>, each "
+                                  f"drift_sample=1, drift_from_aim=1, drift_from_exact_aim=1, "
+                                  f"hold=<steps> or "
+                                  f"cooldown=<steps>, each "
                                   f"once, e.g. "
                                   f"dt:runs/full#target=300#drift_threshold=-1")
-        if key == "drift_sample" and number not in (0.0, 1.0):
-            raise EvaluationError(f"controller {text!r}: drift_sample is 1 (sample the drift) "
-                                  f"or 0, not {value}")
+        if key in ("drift_sample", "drift_from_aim", "drift_from_exact_aim") and number not in (
+                0.0, 1.0):
+            raise EvaluationError(f"controller {text!r}: {key} is 1 (on) or 0, not {value}")
         if key in ("hold", "cooldown") and (number != int(number)
                                             or number < (1 if key == "hold" else 0)):
             raise EvaluationError(f"controller {text!r}: {key} is a whole number of steps "
@@ -201,6 +209,11 @@ def parse_controller(text: str) -> ControllerSpec:
     drift_threshold = options.get("drift_threshold")
     target_per_metre = options.get("target_per_metre")
     drift_sample = bool(options.get("drift_sample", 0.0))
+    drift_from = ("aim" if options.get("drift_from_aim") else "") + (
+        "exact_aim" if options.get("drift_from_exact_aim") else "")
+    if drift_from not in ("", "aim", "exact_aim"):
+        raise EvaluationError(f"controller {text!r}: give #drift_from_aim or "
+                              f"#drift_from_exact_aim, not both")
     hold_steps, cooldown_steps = int(options.get("hold", 0)), int(options.get("cooldown", 0))
     if target_return is not None and target_per_metre is not None:
         raise EvaluationError(f"controller {text!r}: give #target or #target_per_metre, not both")
@@ -223,6 +236,8 @@ def parse_controller(text: str) -> ControllerSpec:
         name += f"#drift_threshold={drift_threshold:g}"
     if drift_sample and not named:
         name += "#drift_sample=1"
+    if drift_from and not named:
+        name += f"#drift_from_{drift_from}=1"
     if hold_steps and not named:
         name += f"#hold={hold_steps}#cooldown={cooldown_steps}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
@@ -230,7 +245,7 @@ def parse_controller(text: str) -> ControllerSpec:
                           drift=prefix != "planner_nodrift", target_return=target_return,
                           drift_threshold=drift_threshold, target_per_metre=target_per_metre,
                           drift_sample=drift_sample, hold_steps=hold_steps,
-                          cooldown_steps=cooldown_steps)
+                          cooldown_steps=cooldown_steps, drift_from=drift_from)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:

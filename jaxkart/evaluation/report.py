@@ -22,8 +22,9 @@ from jaxkart import fileio
 from jaxkart.evaluation.protocol import BUILTIN_CONTROLLERS, UNPERTURBED, Protocol
 
 STAT_NAMES = ("mean", "median", "std", "max", "min", "range")
-# The references of the paired comparison: the coaches, whose runs are perturbed like a DT's.
-PAIRED_REFERENCES = ("coach", "coach_drift")
+# The references of the paired comparison: the coaches, whose runs are perturbed like a DT's
+# (coach_macro: the drift coach with the DTs' drift macro, the line a macro DT imitates).
+PAIRED_REFERENCES = ("coach", "coach_drift", "coach_macro")
 # The built-in controllers' reference lines in the figures.
 REFERENCE_STYLES = {"coach": "tab:green", "coach_drift": "tab:olive", "coach_macro": "tab:purple",
                     "ai": "tab:red"}
