@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -175,6 +176,45 @@ def test_the_end_to_end_macro_dt_starts_from_the_multi_track_dt_on_the_macro_coa
         assert rows[-1] == (f"DriftModel_e2e_macro_s{seed}=dt:{e2e_macro.workdir(seed)}"
                             f"#target={e2e_macro.PICKED}#hold={hold}#cooldown={cooldown}")
     assert len({e2e_macro.workdir(seed) for seed in e2e_macro.SEEDS}) == len(e2e_macro.SEEDS)
+
+
+def test_the_shipped_start_runs_the_same_recipe_from_the_committed_dt_alone():
+    from configs.lighthouse import e2e_macro, e2e_macro_shipped
+    from configs.tracks import multitrack
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_macro_shipped.py")
+    by_name = {s["name"]: s for s in stages}
+    names = [s["name"] for s in stages]
+    # from nothing: the two stores, then the trainings, with no multi-track stage before them
+    assert names[:2] == ["collect_hold_macro", "collect_hold_macro_start"]
+    assert not any(s["run"] == "train" and s["workdir"].startswith("runs/tracks") for s in stages)
+    assert os.path.isfile(os.path.join(multitrack.SHIPPED, "model.json"))  # committed
+    macro = {s["name"]: s for s in experiment.load_stages("configs/lighthouse/e2e_macro.py")}
+    predict = "--config.model.predict=('steer', 'acceleration', 'drift')"
+    no_returns = "--config.model.condition_on_return=False"
+    for family, row in (("drift", "DriftModel"), ("full", "FullModel"), ("bc", "BC")):
+        for seed in e2e_macro_shipped.SEEDS:
+            suffix = f"_s{seed}" if seed else ""
+            train = by_name[f"{family}_e2e_shipped{suffix}"]
+            assert train["workdir"] == f"runs/closed_loop/{family}_e2e_shipped{suffix}"
+            assert f"--config.init_from={multitrack.SHIPPED}" in train["args"]
+            # everything else as e2e_macro.py's DriftModel of the same seed, but what the
+            # family learns and sees
+            same = macro[f"drift_e2e_macro{suffix}"]["args"]
+            assert [a for a in train["args"] if "init_from" not in a
+                    and a not in (predict, no_returns)] == [a for a in same if "init_from" not in a]
+            assert (predict in train["args"]) == (family != "drift")
+            assert (no_returns in train["args"]) == (family == "bc")
+            evaluation = by_name[f"eval_{family}_e2e_shipped_s{seed}"]["args"]
+            assert evaluation[evaluation.index("--out") + 1] == "runs/closed_loop/eval"
+            rows = evaluation[1].split(",")
+            assert rows[-1].startswith(f"{row}_e2e_shipped_s{seed}=dt:{train['workdir']}#")
+            assert names.index(train["name"]) < names.index(f"eval_{family}_e2e_shipped_s{seed}")
+            if family != "bc":  # a screen picks the target before any protocol row
+                assert (names.index(f"screen_{family}_e2e_shipped")
+                        < names.index(f"eval_{family}_e2e_shipped_s{seed}"))
+    # the DriftModel's three seeds come first
+    assert names.index("eval_drift_e2e_shipped_s2") < names.index("full_e2e_shipped")
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():

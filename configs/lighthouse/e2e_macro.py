@@ -28,43 +28,64 @@ PICKED = 300  # by seed 0's screen (below)
 SEEDS = (0, 1, 2)  # training seeds: config.seed = data.shuffle_seed
 
 
-def workdir(seed: int = 0) -> str:
-    return R + (f"_s{seed}" if seed else "")
+def workdir(seed: int = 0, r: str = R) -> str:
+    return r + (f"_s{seed}" if seed else "")
 
 
-def controllers(name: str = "DriftModel_e2e_macro_t{t}", targets=TARGETS, seed: int = 0
-                ) -> list[str]:
+def controllers(name: str = "DriftModel_e2e_macro_t{t}", targets=TARGETS, seed: int = 0,
+                r: str = R) -> list[str]:
     hold, cooldown = dt.MACRO
-    return [f"{name.format(t=t)}=dt:{workdir(seed)}#target={t}#hold={hold}#cooldown={cooldown}"
+    return [f"{name.format(t=t)}=dt:{workdir(seed, r)}#target={t}#hold={hold}#cooldown={cooldown}"
             for t in targets]
 
 
-def row(seed: int) -> str:
+def row(seed: int, name: str = "DriftModel_e2e_macro_s{seed}", r: str = R,
+        picked: int = PICKED) -> str:
     """The protocol's row of a training seed, at the target seed 0's screen picked."""
-    [out] = controllers(f"DriftModel_e2e_macro_s{seed}", (PICKED,), seed)
+    [out] = controllers(name.format(seed=seed), (picked,), seed, r)
     return out
 
 
-def train(seed: int) -> dict:
+# What a family adds to the DriftModel's training (dt.py's full_macro and bc_macro alike): the
+# FullModel learns its acceleration too; its behaviour-cloning control sees no returns.
+FAMILY_ARGS = {
+    "drift": [],
+    "full": ["--config.model.predict=('steer', 'acceleration', 'drift')"],
+    "bc": ["--config.model.predict=('steer', 'acceleration', 'drift')",
+           "--config.model.condition_on_return=False"],
+}
+
+
+def train(seed: int, r: str = R, init: str = INIT, family: str = "drift") -> dict:
     return volume.train(
-        "drift_e2e_macro" + (f"_s{seed}" if seed else ""), *volume.END_TO_END,
+        workdir(seed, r).rsplit("/", 1)[-1], *volume.END_TO_END,
         f"--config.train.steps={STEPS}", "--config.train.eval_every=250",
         "--config.train.checkpoint_every=100", "--config.data.upweight_fraction=0.1",
         "--config.data.upweight=3", f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}",
-        workdir=workdir(seed), store=f"{paths.HOLD_MACRO},{paths.HOLD_START}", init_from=INIT)
+        *FAMILY_ARGS[family],
+        workdir=workdir(seed, r), store=f"{paths.HOLD_MACRO},{paths.HOLD_START}", init_from=init)
+
+
+def collections() -> list[dict]:
+    """The macro's two stores: the coach's laps driven with the macro, from the start line and
+    from perturbed starts (the "start" recipe's 300 laps)."""
+    return [dict(name="collect_hold_macro", run="collect", config="configs/collect_hold_macro.py"),
+            dict(name="collect_hold_macro_start", run="collect",
+                 config="configs/collect_hold_macro_start.py")]
+
+
+def screen(name: str, r: str, out: str, label: str = "DriftModel_e2e_macro_t{t}") -> dict:
+    """Seed 0's model at TARGETS on race seeds 9000+ (10 runs), beside the coaches."""
+    return dict(name=name, run="evaluate",
+                args=["--controllers",
+                      ",".join(["coach_drift", "coach_macro", *controllers(label, r=r)]),
+                      "--runs", "10", "--base_seed", "9000", "--out", out])
 
 
 def stages():
     before = end_to_end.training()
-    out = before + [
-        dict(name="collect_hold_macro", run="collect", config="configs/collect_hold_macro.py"),
-        dict(name="collect_hold_macro_start", run="collect",
-             config="configs/collect_hold_macro_start.py"),
-        train(0),
-        dict(name="screen_e2e_macro", run="evaluate",
-             args=["--controllers", ",".join(["coach_drift", "coach_macro", *controllers()]),
-                   "--runs", "10", "--base_seed", "9000", "--out", "runs/screen/e2e_macro"]),
-    ]
+    out = before + collections() + [
+        train(0), screen("screen_e2e_macro", R, "runs/screen/e2e_macro")]
     # The screen's pick (session 17: target 300, 10/10 in a median of 589, mean 590.6, faster
     # than the drift coach on all 10; target 360: 588.5, mean 591.6, 9 of 10) on the protocol,
     # in the closed-loop lane's evaluation beside the coaches and coach_macro; then each other
