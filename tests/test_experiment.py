@@ -179,7 +179,7 @@ def test_the_end_to_end_macro_dt_starts_from_the_multi_track_dt_on_the_macro_coa
 
 
 def test_the_shipped_start_runs_the_same_recipe_from_the_committed_dt_alone():
-    from configs.lighthouse import e2e_macro, e2e_macro_shipped
+    from configs.lighthouse import e2e_macro_shipped
     from configs.tracks import multitrack
 
     stages = experiment.load_stages("configs/lighthouse/e2e_macro_shipped.py")
