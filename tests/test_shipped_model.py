@@ -1,5 +1,6 @@
-"""The shipped lighthouse DTs (results/lighthouse/model, and model_macro: the drift-macro
-DriftModel): small, finite, load; the first drives."""
+"""The shipped lighthouse DTs (results/lighthouse/model; model_macro: the drift-macro
+DriftModel; model_e2e_macro and model_e2e_shipped: the macro data with the encoder trained end
+to end): small, finite, load; the first drives."""
 
 from __future__ import annotations
 
@@ -18,9 +19,13 @@ ROOT = Path(__file__).parent.parent
 MODEL = ROOT / "results" / "lighthouse" / "model"
 # The drift-macro DriftModel (session 13), driven with #hold=16#cooldown=6 at target 360
 MACRO_MODEL = ROOT / "results" / "lighthouse" / "model_macro"
+# Sessions 17 and 18, driven with #hold=16#cooldown=6 at target 300
+E2E_MODELS = ["model_e2e_macro", "model_e2e_shipped"]
 
 
-@pytest.mark.parametrize("model", [MODEL, MACRO_MODEL], ids=["model", "model_macro"])
+@pytest.mark.parametrize("model", [MODEL, MACRO_MODEL,
+                                   *(ROOT / "results" / "lighthouse" / m for m in E2E_MODELS)],
+                         ids=["model", "model_macro", *E2E_MODELS])
 def test_shipped_model_is_parameters_only_and_loads(model):
     info = json.loads((model / "model.json").read_text())
     assert info["task"] == "dt" and export.directory_bytes(model) <= export.MAX_BYTES
