@@ -9,18 +9,19 @@ three tracks' frames first: hours of collection and training before lighthouse's
 Here the start is the committed shipped DT (results/lighthouse/model, its encoder the paper's
 frozen autoencoder), so the command runs from nothing in about the time of its collections and
 its three trainings; and the pair of files answers whether the multi-track pretraining is what
-made DriftModel_e2e_macro_s0 (596) fast.
+made DriftModel_e2e_macro_s0 (596) fast. Then the FullModel (its acceleration learned too)
+and its behaviour-cloning control (no returns), trained the same way, seed by seed.
 """
 
 from configs.lighthouse import e2e_macro
 from configs.lighthouse import stages as s
 from configs.tracks import multitrack
 
-R = f"{e2e_macro.paths.CLOSED}/drift_e2e_shipped"
 INIT = multitrack.SHIPPED
 SEEDS = e2e_macro.SEEDS
-# The target each family's row plays at, by its seed-0 screen (below): the DriftModel's 300.
-# The FullModel's screen picks its own; the behaviour-cloning control ignores its target.
+# The target each family's row plays at, by its seed-0 screen (below). The DriftModel's
+# (session 18): target 300 lapped 10/10 in a median of 589 (mean 589.6), target 360 9/10 in
+# 601. The FullModel's screen picks its own; the behaviour-cloning control ignores its target.
 PICKED = {"drift": 300, "full": 300, "bc": 300}
 ROW = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
 
