@@ -13,7 +13,7 @@ made DriftModel_e2e_macro_s0 (596) fast. Then the FullModel (its acceleration le
 and its behaviour-cloning control (no returns), trained the same way, seed by seed.
 """
 
-from configs.lighthouse import e2e_macro
+from configs.lighthouse import e2e_macro, paths
 from configs.lighthouse import stages as s
 from configs.tracks import multitrack
 
@@ -27,7 +27,7 @@ ROW = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
 
 
 def workdir_base(family: str) -> str:
-    return f"{e2e_macro.paths.CLOSED}/{family}_e2e_shipped"
+    return f"{paths.CLOSED}/{family}_e2e_shipped"
 
 
 def row(seed: int, family: str = "drift") -> str:
