@@ -6,7 +6,9 @@ what each round's data looks like, and how long each stage took.
 
 Rows of the evaluation named <Family>_r<N>[_<variant>] (Planner_r0, DriftModel_r2_expert) are
 grouped by family and variant and ordered by round N; coach, coach_drift and ai are the
-reference lines. Stage times come from jaxkart.experiment's runs/experiment_times.jsonl and
+reference lines. `--series NAME=ROW0,ROW1,...` names a lane's rows round by round instead (rows
+named otherwise, such as a round 0 from another experiment); given, only the series are drawn.
+Stage times come from jaxkart.experiment's runs/experiment_times.jsonl and
 from experiment logs ("== <stage>: exit <code> after <N> s").
 """
 
@@ -44,6 +46,22 @@ def rounds_by_family(table: list[dict]) -> dict[str, list[tuple[int, dict]]]:
         if key != base and base in families and families[key][0][0] > 0:
             families[key] = [r for r in families[base] if r[0] == 0] + families[key]
     return dict(families)
+
+
+def series_families(table: list[dict], series: list[str]) -> dict[str, list[tuple[int, dict]]]:
+    """{NAME: [(0, row), (1, row), ...]} from "NAME=ROW0,ROW1,..." (round i: the i-th row)."""
+    rows = {row["controller"]: row for row in table}
+    families = {}
+    for spec in series:
+        name, sep, names = spec.partition("=")
+        members = [n for n in names.split(",") if n]
+        if not sep or not name or not members:
+            raise ValueError(f"--series {spec!r} is not NAME=ROW0,ROW1,...")
+        missing = [n for n in members if n not in rows]
+        if missing:
+            raise ValueError(f"--series {name}: the evaluation has no row {', '.join(missing)}")
+        families[name] = [(i, rows[n]) for i, n in enumerate(members)]
+    return families
 
 
 def stage_times(times_file: Path | None, logs: list[Path]) -> dict[str, float]:
@@ -153,6 +171,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--eval", required=True, help="the rounds' evaluation directory")
     parser.add_argument("--stores", help="directory holding the rounds' episode stores")
+    parser.add_argument("--store", action="append", default=[],
+                        help="one round's episode store (instead of, or beside, --stores)")
+    parser.add_argument("--series", action="append", default=[],
+                        help="NAME=ROW0,ROW1,...: a lane's rows, round by round")
     parser.add_argument("--times", default="runs/experiment_times.jsonl")
     parser.add_argument("--log", action="append", default=[], help="an experiment log")
     parser.add_argument("--out", required=True, help="where to write the report")
@@ -163,14 +185,18 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     summary = relative_workdirs(json.loads((source / "summary.json").read_text()))
-    families = rounds_by_family(summary["table"])
+    try:
+        families = (series_families(summary["table"], args.series) if args.series
+                    else rounds_by_family(summary["table"]))
+    except ValueError as e:
+        print(f"rounds_report: error: {e}", file=sys.stderr)
+        return 2
     references = {r["controller"]: r for r in summary["table"] if r["controller"] in REFERENCES}
     store_rows = []
-    if args.stores:
-        for store in sorted(Path(args.stores).iterdir()):
-            if store.is_dir():
-                store_rows += [r for r in dataset_stats.store_rows(str(store))
-                               if r["controller"] == "all"]
+    stores = [str(p) for p in sorted(Path(args.stores).iterdir())
+              if p.is_dir()] if args.stores else []
+    for store in stores + args.store:
+        store_rows += [r for r in dataset_stats.store_rows(store) if r["controller"] == "all"]
     times = stage_times(Path(args.times), [Path(p) for p in args.log])
     out.mkdir(parents=True, exist_ok=True)
     plot(families, references, out / "rounds.png")

@@ -217,6 +217,86 @@ def test_the_shipped_start_runs_the_same_recipe_from_the_committed_dt_alone():
     assert names.index("eval_drift_e2e_shipped_s2") < names.index("full_e2e_shipped")
 
 
+def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
+    from configs.lighthouse import dagger_collect, e2e_rounds
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_rounds.py")
+    by_name = {s["name"]: s for s in stages}
+    names = [s["name"] for s in stages]
+    # from nothing: round 0 is e2e_macro_shipped's own stage (the same workdir and arguments)
+    shipped = {s["name"]: s for s in experiment.load_stages("configs/lighthouse/e2e_macro_shipped.py")}
+    assert names[:3] == ["collect_hold_macro", "collect_hold_macro_start", "drift_e2e_shipped"]
+    assert by_name["drift_e2e_shipped"] == shipped["drift_e2e_shipped"]
+    seeds = set()
+    for n in range(1, e2e_rounds.ROUNDS + 1):
+        ode, dagger = by_name[f"drift_e2e_r{n}"], by_name[f"drift_e2e_r{n}_expert"]
+        for train in (ode, dagger):
+            assert f"--config.init_from={e2e_rounds.learner(n - 1)}" in train["args"]
+            stores = next(a for a in train["args"] if a.startswith("--config.data.store="))
+            assert f"data/closed_loop/e2m_r{n}" in stores.split(",")
+            for lane in ("e2m", "e2x"):  # the rollouts come before the trainings on them
+                assert names.index(f"collect_{lane}_r{n}") < names.index(train["name"])
+        # the last --config.data.action_labels wins (absl): executed for the Online DT's,
+        # the recipe's coach steer for DAgger's, which alone sees the noisy laps
+        labels = [[a for a in t["args"] if "action_labels" in a][-1] for t in (ode, dagger)]
+        assert labels == ["--config.data.action_labels=executed",
+                          "--config.data.action_labels=expert_steer"]
+        assert "e2x" not in next(a for a in ode["args"] if "data.store" in a)
+        assert f"data/closed_loop/e2x_r{n}" in next(a for a in dagger["args"] if "data.store" in a)
+        # the screen (race seeds 9000+) before the protocol's rows
+        assert names.index(f"screen_e2e_r{n}") < names.index(f"eval_e2e_r{n}")
+        screen = by_name[f"screen_e2e_r{n}"]["args"]
+        assert screen[screen.index("--base_seed") + 1] == "9000"
+        rows = by_name[f"eval_e2e_r{n}"]["args"][1].split(",")
+        assert f"DriftModel_e2e_r{n}_s0=dt:{ode['workdir']}#target=340#hold=16#cooldown=6" in rows
+        for lane in ("e2m", "e2x"):
+            config = dagger_collect.get_config(f"{lane}{n}")
+            [group] = config.schedule
+            assert group["learner"] == f"dt:{e2e_rounds.learner(n - 1)}"
+            assert (group.get("steer_noise", 0) > 0) == (lane == "e2x")
+            assert group["beta"] == 0.0 and group["perturb_max_steps"] == 15
+            seeds.add(config.base_seed)
+        # the other training seeds: their own rollouts and round 0, the lane's variant alone
+        for seed in e2e_rounds.SEEDS[1:]:
+            assert f"drift_e2e_r{n}_s{seed}" not in by_name
+            train = by_name[f"drift_e2e_r{n}_expert_s{seed}"]
+            assert train["workdir"] == f"runs/closed_loop/drift_e2e_r{n}_expert_s{seed}"
+            assert f"--config.init_from={e2e_rounds.learner(n - 1, seed)}" in train["args"]
+            assert f"--config.seed={seed}" in train["args"]
+            stores = next(a for a in train["args"] if "data.store" in a).split("=", 1)[1]
+            assert {f"data/closed_loop/e2m_r{n}_s{seed}", f"data/closed_loop/e2x_r{n}_s{seed}"} < set(
+                stores.split(","))
+            for lane in ("e2m", "e2x"):
+                config = dagger_collect.get_config(f"{lane}{n}_s{seed}")
+                assert config.schedule[0]["learner"] == f"dt:{e2e_rounds.learner(n - 1, seed)}"
+                seeds.add(config.base_seed)
+    if e2e_rounds.ROUNDS == 1:
+        assert e2e_rounds.learner(0, 2) == "runs/closed_loop/drift_e2e_shipped_s2"
+    # the FullModel through the same round: its own round 0 and rollouts, acceleration learned
+    predict = "--config.model.predict=('steer', 'acceleration', 'drift')"
+    assert by_name["full_e2e_shipped"] == shipped["full_e2e_shipped"]
+    assert e2e_rounds.learner(0, 0, "full") == "runs/closed_loop/full_e2e_shipped"
+    for n in range(1, e2e_rounds.ROUNDS + 1):
+        full = by_name[f"full_e2e_r{n}_expert"]
+        assert predict in full["args"]
+        assert f"--config.init_from={e2e_rounds.learner(n - 1, 0, 'full')}" in full["args"]
+        stores = next(a for a in full["args"] if "data.store" in a).split("=", 1)[1].split(",")
+        assert {f"data/closed_loop/f2m_r{n}", f"data/closed_loop/f2x_r{n}"} <= set(stores)
+        assert not any("e2m" in store or "e2x" in store for store in stores)
+        for lane in ("f2m", "f2x"):
+            assert names.index(f"collect_{lane}_r{n}") < names.index(full["name"])
+            config = dagger_collect.get_config(f"{lane}{n}")
+            assert config.schedule[0]["learner"] == f"dt:{e2e_rounds.learner(n - 1, 0, 'full')}"
+            seeds.add(config.base_seed)
+        assert names.index(f"screen_full_e2e_r{n}") < names.index(f"eval_full_e2e_r{n}")
+        rows = by_name[f"eval_full_e2e_r{n}"]["args"][1].split(",")
+        assert rows[-1].startswith(f"FullModel_e2e_r{n}_expert_s0=dt:{full['workdir']}#")
+    runs = len(e2e_rounds.SEEDS) + len(e2e_rounds.FULL_SEEDS)
+    assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs  # no two collections share race seeds
+    with pytest.raises(ValueError, match="e2mN"):
+        dagger_collect.get_config("e2m0")
+
+
 def test_the_macro_recipes_train_each_family_and_seed_alike():
     """The other macro recipes' data and stores; DriftModel, FullModel and BC of each seed of
     the final recipe: the same data, steps, start and seed; BC differs from the FullModel in

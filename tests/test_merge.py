@@ -126,3 +126,30 @@ def test_the_command_refuses_bad_input_in_one_line(two, tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert (base / "full" / "keep.txt").read_text() == "mine"
     assert not (base / "m").exists()
+
+
+def test_any_two_rows_pair_run_by_run_as_the_report_pairs_them_with_a_coach(two):
+    """jaxkart.evaluation.pairs: a model against its control, from an evaluation's runs.csv."""
+    from jaxkart.evaluation import pairs
+
+    base, coaches, old, _ = two
+    [row] = pairs.table(base / "a", ["Old_s0:coach"])
+    [expected] = [r for r in report.paired([r for r in old["Old_s0"] if r["run"] != UNPERTURBED]
+                                           + [r for r in coaches["coach"]
+                                              if r["run"] != UNPERTURBED])
+                  if r["reference"] == "coach"]
+    assert row == expected
+    # a learned row as the reference, which the report's own table never pairs with
+    [row] = pairs.table(base / "a", ["coach:Old_s0"])
+    diffs = [c["steps"] - o["steps"] for c, o in zip(coaches["coach"], old["Old_s0"], strict=True)
+             if c["run"] != UNPERTURBED]
+    assert (row["faster"], row["slower"]) == (sum(d < 0 for d in diffs), sum(d > 0 for d in diffs))
+    assert row["median_difference"] == float(np.median(diffs)) and row["pairs"] == RUNS
+    for args, message in ((["Old_s0:nobody"], "has no row nobody"), (["Old_s0"], "not CONTROLLER")):
+        proc = subprocess.run([sys.executable, "-m", "jaxkart.evaluation.pairs", str(base / "a"),
+                               *args], capture_output=True, text=True)
+        assert proc.returncode != 0 and proc.stderr.startswith("pairs: error:"), proc.stderr
+        assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    out = subprocess.run([sys.executable, "-m", "jaxkart.evaluation.pairs", str(base / "a"),
+                          "Old_s0:coach"], capture_output=True, text=True, check=True).stdout
+    assert f"| Old_s0 | coach | {RUNS} | {expected['faster']} |" in out

@@ -40,3 +40,24 @@ def test_report_groups_rounds_and_reads_stage_times(tmp_path):
     assert "| Planner | 1 | 673.5 |" in text and "| planner_r1 | 2.5 |" in text
     assert (out / "rounds.png").read_bytes()[:4] == b"\x89PNG"
     assert rounds_report.main(["--eval", str(tmp_path / "none"), "--out", str(out)]) == 2
+
+
+def test_series_name_a_lanes_rows_whatever_they_are_called(tmp_path):
+    table = [row("coach_drift", 606), row("DriftModel_e2e_shipped_s0", 589, 0.9),
+             row("DriftModel_e2e_r1_expert_s0", 589), row("Planner_r0", 707.5)]
+    families = rounds_report.series_families(
+        table, ["e2e_s0=DriftModel_e2e_shipped_s0,DriftModel_e2e_r1_expert_s0"])
+    assert list(families) == ["e2e_s0"]
+    assert [(r, x["controller"]) for r, x in families["e2e_s0"]] == [
+        (0, "DriftModel_e2e_shipped_s0"), (1, "DriftModel_e2e_r1_expert_s0")]
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "summary.json").write_text(json.dumps({"table": table, "paired": []}))
+    out = tmp_path / "out"
+    args = ["--eval", str(tmp_path / "eval"), "--out", str(out), "--times", str(tmp_path / "t")]
+    assert rounds_report.main([*args, "--series",
+                               "e2e_s0=DriftModel_e2e_shipped_s0,DriftModel_e2e_r1_expert_s0"]) == 0
+    text = (out / "rounds.md").read_text()
+    assert "| e2e_s0 | 0 | 589 |" in text and "| e2e_s0 | 1 | 589 |" in text
+    assert "Planner" not in text.split("## Each round")[0]  # only the series are drawn
+    assert rounds_report.main([*args, "--series", "e2e_s0=DriftModel_e2e_r9_s0"]) == 2
+    assert rounds_report.main([*args, "--series", "e2e_s0"]) == 2

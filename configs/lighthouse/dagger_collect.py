@@ -30,8 +30,14 @@ drift-macro lane: the DriftModel of round N-1 of that lane and seed (round 0:
 dt.py:drift_macro) drives alone with its drift macro (dt.MACRO: each drift it starts held, then
 a cooldown) at targets up to the best return of the drift-hold data, from a start
 perturbation; its episodes keep their true returns.
+"e2mN[_sS]" / "e2xN[_sS]": round N of the end-to-end lane (configs/lighthouse/e2e_rounds.py):
+that lane's DriftModel of round N-1 and training seed S (round 0: e2e_macro_shipped.py's)
+drives alone with the drift macro at E2E_TARGETS (its screen's target and above), from a start
+perturbation; "e2x" with correlated steering noise (max sigma EXPLORE_NOISE), "e2m" without;
+"f2mN[_sS]" / "f2xN[_sS]" the same for that lane's FullModel.
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
-/ 110_000 / 120_000 (ftm: 150_000) + 10_000 S + 1000 N + i;
+/ 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000)
++ 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
 
@@ -45,6 +51,8 @@ EXPLORE_TARGETS = (285.0, 300.0, 315.0)
 EXPLORE_NOISE = 0.4
 STEER_SCALE_MIN = 0.4
 HOLD_TARGETS = (320.0, 340.0, 360.0)  # the drift-hold data's best return: 359.9
+E2E_TARGETS = (300.0, 320.0, 340.0)  # the end-to-end DTs' pick (300) and above
+E2E_EPISODES = 30
 
 
 def get_config(arg="planner1"):
@@ -71,23 +79,8 @@ def get_config(arg="planner1"):
         "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
                 dict(steer_scale_min=STEER_SCALE_MIN)),
     }
-    if arg.startswith(("dtm", "ftm")):
-        family = {"dtm": "drift", "ftm": "full"}[arg[:3]]
-        name, seed = dt.seeded(arg)
-        n = int(name[3:]) if name[3:].isdigit() else 0
-        if n < 1:
-            raise ValueError(f"unknown closed-loop collection {arg!r}: dtmN[_sS] or "
-                             f"ftmN[_sS], N >= 1")
-        suffix = f"_s{seed}" if seed else ""
-        config.store = f"{paths.DAGGER_DATA}/{arg[:3]}_r{n}{suffix}"
-        config.base_seed = (120_000 if family == "drift" else 150_000) + 10_000 * seed + 1000 * n
-        hold, cooldown = dt.MACRO
-        learner = dt.macro_workdir(n - 1, seed, family)
-        config.schedule = [dict(controller="learner", learner=f"dt:{learner}",
-                                beta=0.0, drift=True, target_returns=list(HOLD_TARGETS),
-                                perturb_max_steps=15, round=n, hold_steps=hold,
-                                cooldown_steps=cooldown, episodes=EXPLORE_EPISODES)]
-        return config
+    if arg[:3] in SEEDED_MACRO_LANES:
+        return _seeded_macro_round(config, arg)
     prefix = arg.rstrip("0123456789")
     if prefix in lanes and arg[len(prefix):]:
         n = int(arg[len(prefix):])
@@ -99,4 +92,45 @@ def get_config(arg="planner1"):
                                    perturb_max_steps=15, round=n, episodes=episodes), **extra}]
         return config
     raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, "
-                     "ndxN, ndbN, dthN, dtmN[_sS] or ftmN[_sS]")
+                     "ndxN, ndbN, dthN, dtmN[_sS], ftmN[_sS], e2mN[_sS] or e2xN[_sS]")
+
+
+def _seeded_macro_lanes() -> dict:
+    """prefix: (seed base, the learner of round n - 1 of seed s, targets, episodes, extra)."""
+    from configs.lighthouse import e2e_rounds  # it imports this module's constants
+
+    return {
+        "dtm": (120_000, lambda n, s: dt.macro_workdir(n, s, "drift"), HOLD_TARGETS,
+                EXPLORE_EPISODES, {}),
+        "ftm": (150_000, lambda n, s: dt.macro_workdir(n, s, "full"), HOLD_TARGETS,
+                EXPLORE_EPISODES, {}),
+        "e2m": (200_000, e2e_rounds.learner, E2E_TARGETS, E2E_EPISODES, {}),
+        "e2x": (300_000, e2e_rounds.learner, E2E_TARGETS, E2E_EPISODES,
+                dict(steer_noise=EXPLORE_NOISE)),
+        "f2m": (400_000, lambda n, s: e2e_rounds.learner(n, s, "full"), E2E_TARGETS,
+                E2E_EPISODES, {}),
+        "f2x": (500_000, lambda n, s: e2e_rounds.learner(n, s, "full"), E2E_TARGETS,
+                E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE)),
+    }
+
+
+SEEDED_MACRO_LANES = ("dtm", "ftm", "e2m", "e2x", "f2m", "f2x")
+
+
+def _seeded_macro_round(config, arg: str):
+    """Round N of training seed S of a lane whose learner drives alone with the drift macro:
+    "<prefix>N[_sS]", its own store and race seeds."""
+    name, seed = dt.seeded(arg)
+    n = int(name[3:]) if name[3:].isdigit() else 0
+    if n < 1:
+        raise ValueError(f"unknown closed-loop collection {arg!r}: {arg[:3]}N[_sS], N >= 1")
+    base, learner, targets, episodes, extra = _seeded_macro_lanes()[arg[:3]]
+    suffix = f"_s{seed}" if seed else ""
+    config.store = f"{paths.DAGGER_DATA}/{arg[:3]}_r{n}{suffix}"
+    config.base_seed = base + 10_000 * seed + 1000 * n
+    hold, cooldown = dt.MACRO
+    config.schedule = [dict(controller="learner", learner=f"dt:{learner(n - 1, seed)}",
+                            beta=0.0, drift=True, target_returns=list(targets),
+                            perturb_max_steps=15, round=n, hold_steps=hold,
+                            cooldown_steps=cooldown, episodes=episodes, **extra)]
+    return config

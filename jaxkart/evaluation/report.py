@@ -99,29 +99,40 @@ def paired(run_records, references=PAIRED_REFERENCES) -> list[dict]:
     built-in coach (its kind is its name); only runs that both played perturbed (or both not)
     with the same seed pair up, so the unperturbable game AI pairs with nothing.
     """
-    by_controller: dict[str, dict[int, dict]] = {}
-    for record in run_records:
-        by_controller.setdefault(record["controller"], {})[record["run"]] = record
+    by_controller = _by_controller(run_records)
     rows = []
     for reference in references:
         ref_runs = by_controller.get(reference)
         if ref_runs is None or next(iter(ref_runs.values())).get("kind") != reference:
             continue
-        for name, runs in by_controller.items():
-            if name == reference:
-                continue
-            diffs = [runs[r]["steps"] - ref["steps"] for r, ref in ref_runs.items()
-                     if r in runs and runs[r].get("seed") == ref.get("seed")
-                     and bool(runs[r].get("perturbed")) == bool(ref.get("perturbed"))]
-            if not diffs:
-                continue
-            faster, slower = sum(d < 0 for d in diffs), sum(d > 0 for d in diffs)
-            rows.append({"controller": name, "reference": reference, "pairs": len(diffs),
-                         "faster": faster, "tied": len(diffs) - faster - slower,
-                         "slower": slower, "median_difference": float(np.median(diffs)),
-                         "mean_difference": float(np.mean(diffs)),
-                         "sign_test_p": sign_test_p(faster, slower)})
+        rows += [row for name in by_controller if name != reference
+                 for row in [pair(run_records, name, reference, by_controller)] if row]
     return rows
+
+
+def _by_controller(run_records) -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    for record in run_records:
+        out.setdefault(record["controller"], {})[record["run"]] = record
+    return out
+
+
+def pair(run_records, name: str, reference: str, by_controller=None) -> dict | None:
+    """One controller against any other row, run by run (paired() is this against each
+    coach); None where they share no run."""
+    by_controller = by_controller or _by_controller(run_records)
+    runs, ref_runs = by_controller.get(name, {}), by_controller.get(reference, {})
+    diffs = [runs[r]["steps"] - ref["steps"] for r, ref in ref_runs.items()
+             if r in runs and runs[r].get("seed") == ref.get("seed")
+             and bool(runs[r].get("perturbed")) == bool(ref.get("perturbed"))]
+    if not diffs:
+        return None
+    faster, slower = sum(d < 0 for d in diffs), sum(d > 0 for d in diffs)
+    return {"controller": name, "reference": reference, "pairs": len(diffs),
+            "faster": faster, "tied": len(diffs) - faster - slower,
+            "slower": slower, "median_difference": float(np.median(diffs)),
+            "mean_difference": float(np.mean(diffs)),
+            "sign_test_p": sign_test_p(faster, slower)}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,150 @@
+"""The paper's step 4 on the end-to-end DriftModel (configs/lighthouse/e2e_macro_shipped.py):
+it drives, its laps join the macro coach's, and training continues, round after round.
+
+    python -m jaxkart.experiment configs/lighthouse/e2e_rounds.py
+
+Round N of training seed S: the lane's DriftModel of round N-1 (round 0: e2e_macro_shipped's
+drift_e2e_shipped[_sS]) drives 30 laps alone with the drift macro at the targets 300, 320 and
+340 from the protocol's kind of start (dagger_collect.py:e2mN[_sS]), and 30 more with
+correlated steering noise (e2xN[_sS]); the coach labels every step. Two trainings continue
+from the round before, ROUND_STEPS steps each, with e2e_macro's recipe (encoder end to end,
+batch 8, the best tenth by return counting three times):
+- drift_e2e_rN[_sS], the Online DT's way: the macro coach's laps and the DT's own noiseless
+  laps, each step's executed action as its target, with its true return-to-go;
+- drift_e2e_rN_expert[_sS], DAgger's labels: the same and the noisy laps too, the coach's
+  steer as the steer target wherever the DT drove (the recipe's data.action_labels), the
+  executed drift and acceleration.
+Then a screen on race seeds 9000+ (10 runs) beside the round before, and the screen's pick on
+the protocol (20 runs, seeds 1234+, the closed-loop lane's evaluation directory). After the
+DriftModel's seeds, the FullModel (e2e_macro_shipped's full_e2e_shipped, its acceleration
+learned too) through the same round with the lane's labels (its rollouts f2mN, f2xN).
+"""
+
+from configs.lighthouse import e2e_macro, e2e_macro_shipped, paths
+from configs.lighthouse import stages as s
+from configs.tracks import volume
+
+ROUNDS = 1
+ROUND_STEPS = 500
+SEEDS = (0, 1, 2)
+# Seed 0 trains both label variants; the other seeds the one its protocol rows favoured
+# (session 19: drift_e2e_r1_expert 589, mean 589.4, 20/20; drift_e2e_r1 592, mean 592.6, 20/20).
+LABELS_AFTER_SEED_0 = ("expert",)
+FULL_SEEDS = (0,)  # the FullModel's training seeds through the rounds
+# family: (its rollouts without and with steering noise, its rows' model name)
+FAMILIES = {"drift": (("e2m", "e2x"), "DriftModel"), "full": (("f2m", "f2x"), "FullModel")}
+TARGETS = (300, 340)  # the screen's targets: round 0's pick, and the rollouts' highest
+# By round 1's seed-0 screen (session 19, runs/screen/e2e_r1, 10 runs on seeds 9000+; round 0
+# at 300: 589, mean 589.6, 10/10): drift_e2e_r1 at 300 588 (mean 591.5) and at 340 588 (mean
+# 590.2), both 10/10; drift_e2e_r1_expert at 300 589.5 with 9/10, at 340 589.5 (mean 593) 10/10.
+PICKED = {"executed": 340, "expert": 340}
+FULL_PICKED = 340  # the FullModel's round 1: by its own screen (below)
+ROW = {"executed": "{model}_e2e_r{n}_s{seed}", "expert": "{model}_e2e_r{n}_expert_s{seed}"}
+
+
+def _suffix(seed: int) -> str:
+    return f"_s{seed}" if seed else ""
+
+
+def workdir(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> str:
+    """The lane's model of round n (0: e2e_macro_shipped's) of a training seed and family;
+    labels "expert": round n's DAgger-labelled control."""
+    if n == 0:
+        return e2e_macro.workdir(seed, e2e_macro_shipped.workdir_base(family))
+    tail = "_expert" if labels == "expert" else ""
+    return f"{paths.CLOSED}/{family}_e2e_r{n}{tail}{_suffix(seed)}"
+
+
+LANE = "expert"  # the variant the lane goes on from: its seed-0 protocol rows' better
+
+
+def learner(n: int, seed: int = 0, family: str = "drift") -> str:
+    """Who drives round n + 1's rollouts, and whom its trainings start from: the lane's
+    round-n model."""
+    return workdir(n, seed, LANE, family)
+
+
+def stores(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> str:
+    lanes = FAMILIES[family][0]
+    rollouts = lanes if labels == "expert" else lanes[:1]
+    return ",".join([paths.HOLD_MACRO, paths.HOLD_START]
+                    + [f"{paths.DAGGER_DATA}/{lane}_r{r}{_suffix(seed)}"
+                       for r in range(1, n + 1) for lane in rollouts])
+
+
+def train(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> dict:
+    r = workdir(n, seed, labels, family)
+    label_args = ["--config.data.action_labels=executed"] if labels == "executed" else []
+    return volume.train(
+        r.rsplit("/", 1)[-1], *volume.END_TO_END, f"--config.train.steps={ROUND_STEPS}",
+        "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
+        "--config.data.upweight_fraction=0.1", "--config.data.upweight=3",
+        f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}", *label_args,
+        *e2e_macro.FAMILY_ARGS[family],
+        workdir=r, store=stores(n, seed, labels, family), init_from=learner(n - 1, seed, family))
+
+
+def _name(n: int, seed: int, labels: str, family: str) -> str:
+    return ROW[labels].format(model=FAMILIES[family][1], n=n, seed=seed)
+
+
+def controllers(n: int, seed: int, labels: str, targets, family: str = "drift") -> list[str]:
+    name = _name(n, seed, labels, family).replace(f"_s{seed}", "_t{t}")
+    return e2e_macro.controllers(name, targets, r=workdir(n, seed, labels, family))
+
+
+def row(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> str:
+    picked = PICKED[labels] if family == "drift" else FULL_PICKED
+    [out] = e2e_macro.controllers(_name(n, seed, labels, family), (picked,),
+                                  r=workdir(n, seed, labels, family))
+    return out
+
+
+def screen(n: int, family: str = "drift", variants=tuple(ROW)) -> dict:
+    model, tail = FAMILIES[family][1], "" if family == "drift" else f"_{family}"
+    before = e2e_macro.controllers(f"{model}_e2e_r{n - 1}_t{{t}}",
+                                   (e2e_macro_shipped.PICKED[family],),
+                                   r=workdir(n - 1, family=family))
+    rows = [c for labels in variants for c in controllers(n, 0, labels, TARGETS, family)]
+    return dict(name=f"screen{tail}_e2e_r{n}", run="evaluate",
+                args=["--controllers", ",".join(["coach_drift", "coach_macro", *before, *rows]),
+                      "--runs", "10", "--base_seed", "9000",
+                      "--out", f"runs/screen/{family + '_' if tail else ''}e2e_r{n}"])
+
+
+def stages():
+    # round 0: e2e_macro_shipped's collections and DriftModels (found done once trained there)
+    out = e2e_macro.collections() + [
+        e2e_macro.train(seed, e2e_macro_shipped.workdir_base("drift"), e2e_macro_shipped.INIT)
+        for seed in SEEDS]
+    for n in range(1, ROUNDS + 1):
+        for seed in SEEDS:
+            out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
+                         config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
+                    for lane in ("e2m", "e2x")]
+            variants = tuple(ROW) if seed == 0 else LABELS_AFTER_SEED_0
+            out += [train(n, seed, labels) for labels in variants]
+            if seed == 0:
+                out.append(screen(n))
+            out.append(s.evaluation(f"eval_e2e_r{n}{_suffix(seed)}",
+                                    ["coach_macro", *(row(n, seed, labels) for labels in variants)]))
+    out += _full_lane()
+    return out
+
+
+def _full_lane() -> list[dict]:
+    """The FullModel's round 0 (e2e_macro_shipped's) and its rounds with the lane's labels."""
+    lanes = FAMILIES["full"][0]
+    out = [e2e_macro.train(seed, e2e_macro_shipped.workdir_base("full"), e2e_macro_shipped.INIT,
+                           "full") for seed in FULL_SEEDS]
+    for n in range(1, ROUNDS + 1):
+        for seed in FULL_SEEDS:
+            out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
+                         config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
+                    for lane in lanes]
+            out.append(train(n, seed, LANE, "full"))
+            if seed == 0:
+                out.append(screen(n, "full", (LANE,)))
+            out.append(s.evaluation(f"eval_full_e2e_r{n}{_suffix(seed)}",
+                                    ["coach_macro", row(n, seed, LANE, "full")]))
+    return out
