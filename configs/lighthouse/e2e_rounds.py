@@ -38,7 +38,9 @@ TARGETS = (300, 340)  # the screen's targets: round 0's pick, and the rollouts' 
 # at 300: 589, mean 589.6, 10/10): drift_e2e_r1 at 300 588 (mean 591.5) and at 340 588 (mean
 # 590.2), both 10/10; drift_e2e_r1_expert at 300 589.5 with 9/10, at 340 589.5 (mean 593) 10/10.
 PICKED = {"executed": 340, "expert": 340}
-FULL_PICKED = 340  # the FullModel's round 1: by its own screen (below)
+# The FullModel's round 1, by its own screen (session 19, runs/screen/full_e2e_r1; round 0 at
+# 300: 591, 10/10): target 300 595.5 (mean 596.1), 340 597 (mean 597.1), both 10/10.
+FULL_PICKED = 300
 ROW = {"executed": "{model}_e2e_r{n}_s{seed}", "expert": "{model}_e2e_r{n}_expert_s{seed}"}
 
 
