@@ -79,8 +79,9 @@ def get_config(arg="planner1"):
         "dts": ("dts_r", 60_000, dt.soft_workdir, EXPLORE_TARGETS, EXPLORE_EPISODES,
                 dict(steer_scale_min=STEER_SCALE_MIN)),
     }
-    if arg[:3] in SEEDED_MACRO_LANES:
-        return _seeded_macro_round(config, arg)
+    seeded_lanes = _seeded_macro_lanes()
+    if arg[:3] in seeded_lanes:
+        return _seeded_macro_round(config, arg, seeded_lanes[arg[:3]])
     prefix = arg.rstrip("0123456789")
     if prefix in lanes and arg[len(prefix):]:
         n = int(arg[len(prefix):])
@@ -92,7 +93,8 @@ def get_config(arg="planner1"):
                                    perturb_max_steps=15, round=n, episodes=episodes), **extra}]
         return config
     raise ValueError(f"unknown closed-loop collection {arg!r}: plannerN, dtN, dtxN, dtsN, "
-                     "ndxN, ndbN, dthN, dtmN[_sS], ftmN[_sS], e2mN[_sS] or e2xN[_sS]")
+                     "ndxN, ndbN, dthN or "
+                     + ", ".join(f"{prefix}N[_sS]" for prefix in seeded_lanes))
 
 
 def _seeded_macro_lanes() -> dict:
@@ -114,17 +116,14 @@ def _seeded_macro_lanes() -> dict:
     }
 
 
-SEEDED_MACRO_LANES = ("dtm", "ftm", "e2m", "e2x", "f2m", "f2x")
-
-
-def _seeded_macro_round(config, arg: str):
+def _seeded_macro_round(config, arg: str, lane: tuple):
     """Round N of training seed S of a lane whose learner drives alone with the drift macro:
     "<prefix>N[_sS]", its own store and race seeds."""
     name, seed = dt.seeded(arg)
     n = int(name[3:]) if name[3:].isdigit() else 0
     if n < 1:
         raise ValueError(f"unknown closed-loop collection {arg!r}: {arg[:3]}N[_sS], N >= 1")
-    base, learner, targets, episodes, extra = _seeded_macro_lanes()[arg[:3]]
+    base, learner, targets, episodes, extra = lane
     suffix = f"_s{seed}" if seed else ""
     config.store = f"{paths.DAGGER_DATA}/{arg[:3]}_r{n}{suffix}"
     config.base_seed = base + 10_000 * seed + 1000 * n
