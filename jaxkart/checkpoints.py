@@ -333,6 +333,12 @@ def _quiet_failed_read() -> None:
     asyncio_logger = logging.getLogger("asyncio")
     if not any(isinstance(f, _NeverRetrievedFilter) for f in asyncio_logger.filters):
         asyncio_logger.addFilter(_NeverRetrievedFilter())
+    # A read finishing in a worker thread while its loop closes: asyncio's future chaining
+    # checks the loop is open, then calls into it (a race), and concurrent.futures logs the
+    # callback's "Event loop is closed" with its traceback (seen once in CI under load).
+    futures_logger = logging.getLogger("concurrent.futures")
+    if not any(isinstance(f, _ClosedLoopFilter) for f in futures_logger.filters):
+        futures_logger.addFilter(_ClosedLoopFilter())
     # Reads still running when their event loop closes raise "Event loop is closed" in Orbax's
     # threads or as unraisable exceptions (at exit, under load): nothing is lost, keep them off
     # stderr. Every other exception is reported as before.
@@ -351,8 +357,7 @@ def _unless_closed_loop(hook, value_of):
     """`hook`, silent for the RuntimeError("Event loop is closed") of an abandoned read, and for
     the error an abandoned read coroutine raises when it is finalised."""
     def quiet(args):
-        value = value_of(args)
-        if isinstance(value, RuntimeError) and "Event loop is closed" in str(value):
+        if _is_closed_loop(value_of(args)):
             return
         if getattr(getattr(args, "object", None), "__name__", "") in _ABANDONED_READS:
             return
@@ -364,6 +369,16 @@ def _unless_closed_loop(hook, value_of):
 class _NeverRetrievedFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         return "exception was never retrieved" not in str(record.msg)
+
+
+def _is_closed_loop(value) -> bool:
+    return isinstance(value, RuntimeError) and "Event loop is closed" in str(value)
+
+
+class _ClosedLoopFilter(logging.Filter):
+    """Drops a log record whose exception is an abandoned read's "Event loop is closed"."""
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.exc_info and _is_closed_loop(record.exc_info[1]))
 
 
 LATEST_ITEMS = ("state", "data", "progress")  # what restoring a full checkpoint reads

@@ -359,6 +359,32 @@ print("RESULT " + json.dumps(error))
 """
 
 
+CLOSED_LOOP_CALLBACKS = """
+import concurrent.futures, sys
+from jaxkart import checkpoints
+checkpoints._quiet_failed_read()
+def closed(_):
+    raise RuntimeError("Event loop is closed")
+def other(_):
+    raise ValueError("a real error")
+for callback in (closed, other):
+    future = concurrent.futures.Future()
+    future.add_done_callback(callback)
+    future.set_result(None)
+"""
+
+
+def test_an_abandoned_reads_closed_loop_in_a_future_callback_stays_off_stderr():
+    """The race CI met once: a read ends in Orbax's thread as its loop closes, asyncio's
+    future chaining calls into the closed loop, and concurrent.futures logs the traceback.
+    That one is dropped; a callback's other errors are still reported."""
+    proc = subprocess.run([sys.executable, "-c", CLOSED_LOOP_CALLBACKS], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Event loop is closed" not in proc.stderr, proc.stderr
+    assert "ValueError: a real error" in proc.stderr, proc.stderr
+
+
 def test_a_checkpoint_of_another_model_is_refused_in_one_line_not_moved_aside(
         tmp_path, config, initial_state):
     """Intact files that do not fit the restore target are a mismatch, not damage; the
