@@ -272,26 +272,41 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
                 seeds.add(config.base_seed)
     if e2e_rounds.ROUNDS == 1:
         assert e2e_rounds.learner(0, 2) == "runs/closed_loop/drift_e2e_shipped_s2"
-    # the FullModel through the same round: its own round 0 and rollouts, acceleration learned
+    # the FullModel and the behaviour-cloning control through the same round, seed by seed:
+    # each its own round 0 (e2e_macro_shipped's stages) and rollouts, acceleration learned
     predict = "--config.model.predict=('steer', 'acceleration', 'drift')"
-    assert by_name["full_e2e_shipped"] == shipped["full_e2e_shipped"]
-    assert e2e_rounds.learner(0, 0, "full") == "runs/closed_loop/full_e2e_shipped"
-    for n in range(1, e2e_rounds.ROUNDS + 1):
-        full = by_name[f"full_e2e_r{n}_expert"]
-        assert predict in full["args"]
-        assert f"--config.init_from={e2e_rounds.learner(n - 1, 0, 'full')}" in full["args"]
-        stores = next(a for a in full["args"] if "data.store" in a).split("=", 1)[1].split(",")
-        assert {f"data/closed_loop/f2m_r{n}", f"data/closed_loop/f2x_r{n}"} <= set(stores)
-        assert not any("e2m" in store or "e2x" in store for store in stores)
-        for lane in ("f2m", "f2x"):
-            assert names.index(f"collect_{lane}_r{n}") < names.index(full["name"])
-            config = dagger_collect.get_config(f"{lane}{n}")
-            assert config.schedule[0]["learner"] == f"dt:{e2e_rounds.learner(n - 1, 0, 'full')}"
-            seeds.add(config.base_seed)
-        assert names.index(f"screen_full_e2e_r{n}") < names.index(f"eval_full_e2e_r{n}")
-        rows = by_name[f"eval_full_e2e_r{n}"]["args"][1].split(",")
-        assert rows[-1].startswith(f"FullModel_e2e_r{n}_expert_s0=dt:{full['workdir']}#")
-    runs = len(e2e_rounds.SEEDS) + len(e2e_rounds.FULL_SEEDS)
+    for family, (lanes, model) in [(f, e2e_rounds.FAMILIES[f]) for f in e2e_rounds.OTHER_SEEDS]:
+        for seed in e2e_rounds.OTHER_SEEDS[family]:
+            tail = f"_s{seed}" if seed else ""
+            base = f"{family}_e2e_shipped{tail}"
+            assert by_name[base] == shipped[base]
+            assert e2e_rounds.learner(0, seed, family) == f"runs/closed_loop/{base}"
+            for n in range(1, e2e_rounds.ROUNDS + 1):
+                train = by_name[f"{family}_e2e_r{n}_expert{tail}"]
+                assert predict in train["args"] and f"--config.seed={seed}" in train["args"]
+                assert (("--config.model.condition_on_return=False" in train["args"])
+                        == (family == "bc"))
+                assert (f"--config.init_from={e2e_rounds.learner(n - 1, seed, family)}"
+                        in train["args"])
+                stores = next(a for a in train["args"] if "data.store" in a).split("=", 1)[1]
+                stores = stores.split(",")
+                assert {f"data/closed_loop/{lane}_r{n}{tail}" for lane in lanes} <= set(stores)
+                assert not any(other in store for store in stores for f, (ls, _) in
+                               e2e_rounds.FAMILIES.items() if f != family for other in ls)
+                assert names.index(base) < names.index(train["name"])
+                for lane in lanes:
+                    assert names.index(f"collect_{lane}_r{n}{tail}") < names.index(train["name"])
+                    config = dagger_collect.get_config(f"{lane}{n}{tail}")
+                    assert (config.schedule[0]["learner"]
+                            == f"dt:{e2e_rounds.learner(n - 1, seed, family)}")
+                    seeds.add(config.base_seed)
+                evaluation = f"eval_{family}_e2e_r{n}{tail}"
+                if seed == 0 and family == "full":
+                    assert names.index(f"screen_full_e2e_r{n}") < names.index(evaluation)
+                rows = by_name[evaluation]["args"][1].split(",")
+                assert rows[-1].startswith(f"{model}_e2e_r{n}_expert_s{seed}=dt:"
+                                           f"{train['workdir']}#")
+    runs = len(e2e_rounds.SEEDS) + sum(map(len, e2e_rounds.OTHER_SEEDS.values()))
     assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs  # no two collections share race seeds
     with pytest.raises(ValueError, match="e2mN"):
         dagger_collect.get_config("e2m0")

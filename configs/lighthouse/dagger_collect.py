@@ -34,9 +34,11 @@ perturbation; its episodes keep their true returns.
 that lane's DriftModel of round N-1 and training seed S (round 0: e2e_macro_shipped.py's)
 drives alone with the drift macro at E2E_TARGETS (its screen's target and above), from a start
 perturbation; "e2x" with correlated steering noise (max sigma EXPLORE_NOISE), "e2m" without;
-"f2mN[_sS]" / "f2xN[_sS]" the same for that lane's FullModel.
+"f2mN[_sS]" / "f2xN[_sS]" the same for that lane's FullModel, "b2mN[_sS]" / "b2xN[_sS]" for its
+behaviour-cloning control.
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
-/ 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000)
+/ 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
+b2m: 600_000; b2x: 700_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -112,6 +114,10 @@ def _seeded_macro_lanes() -> dict:
         "f2m": (400_000, lambda n, s: e2e_rounds.learner(n, s, "full"), E2E_TARGETS,
                 E2E_EPISODES, {}),
         "f2x": (500_000, lambda n, s: e2e_rounds.learner(n, s, "full"), E2E_TARGETS,
+                E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE)),
+        "b2m": (600_000, lambda n, s: e2e_rounds.learner(n, s, "bc"), E2E_TARGETS,
+                E2E_EPISODES, {}),
+        "b2x": (700_000, lambda n, s: e2e_rounds.learner(n, s, "bc"), E2E_TARGETS,
                 E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE)),
     }
 

@@ -16,8 +16,10 @@ batch 8, the best tenth by return counting three times):
   executed drift and acceleration.
 Then a screen on race seeds 9000+ (10 runs) beside the round before, and the screen's pick on
 the protocol (20 runs, seeds 1234+, the closed-loop lane's evaluation directory). After the
-DriftModel's seeds, the FullModel (e2e_macro_shipped's full_e2e_shipped, its acceleration
-learned too) through the same round with the lane's labels (its rollouts f2mN, f2xN).
+DriftModel's seeds, the FullModel (e2e_macro_shipped's full_e2e_shipped[_sS], its acceleration
+learned too) and then its behaviour-cloning control (bc_e2e_shipped[_sS], no returns), seed
+by seed, each from its own round 0 through the same rounds with the lane's labels (their
+rollouts f2mN[_sS], f2xN[_sS] and b2mN[_sS], b2xN[_sS]).
 """
 
 from configs.lighthouse import e2e_macro, e2e_macro_shipped, paths
@@ -30,9 +32,14 @@ SEEDS = (0, 1, 2)
 # Seed 0 trains both label variants; the other seeds the one its protocol rows favoured
 # (session 19: drift_e2e_r1_expert 589, mean 589.4, 20/20; drift_e2e_r1 592, mean 592.6, 20/20).
 LABELS_AFTER_SEED_0 = ("expert",)
-FULL_SEEDS = (0,)  # the FullModel's training seeds through the rounds
+# The other families' training seeds through the rounds, in the order they run: the FullModel
+# (its acceleration learned too), then the behaviour-cloning control (the FullModel's network
+# without returns), each with the lane's labels.
+OTHER_SEEDS = {"full": (0, 1, 2), "bc": (0, 1, 2)}
+FULL_SEEDS = OTHER_SEEDS["full"]
 # family: (its rollouts without and with steering noise, its rows' model name)
-FAMILIES = {"drift": (("e2m", "e2x"), "DriftModel"), "full": (("f2m", "f2x"), "FullModel")}
+FAMILIES = {"drift": (("e2m", "e2x"), "DriftModel"), "full": (("f2m", "f2x"), "FullModel"),
+            "bc": (("b2m", "b2x"), "BC")}
 TARGETS = (300, 340)  # the screen's targets: round 0's pick, and the rollouts' highest
 # By round 1's seed-0 screen (session 19, runs/screen/e2e_r1, 10 runs on seeds 9000+; round 0
 # at 300: 589, mean 589.6, 10/10): drift_e2e_r1 at 300 588 (mean 591.5) and at 340 588 (mean
@@ -41,6 +48,7 @@ PICKED = {"executed": 340, "expert": 340}
 # The FullModel's round 1, by its own screen (session 19, runs/screen/full_e2e_r1; round 0 at
 # 300: 591, 10/10): target 300 595.5 (mean 596.1), 340 597 (mean 597.1), both 10/10.
 FULL_PICKED = 300
+BC_PICKED = 300  # it plays with no return: e2e_macro_shipped's row, its target ignored
 ROW = {"executed": "{model}_e2e_r{n}_s{seed}", "expert": "{model}_e2e_r{n}_expert_s{seed}"}
 
 
@@ -96,7 +104,7 @@ def controllers(n: int, seed: int, labels: str, targets, family: str = "drift") 
 
 
 def row(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> str:
-    picked = PICKED[labels] if family == "drift" else FULL_PICKED
+    picked = {"drift": PICKED[labels], "full": FULL_PICKED, "bc": BC_PICKED}[family]
     [out] = e2e_macro.controllers(_name(n, seed, labels, family), (picked,),
                                   r=workdir(n, seed, labels, family))
     return out
@@ -130,23 +138,23 @@ def stages():
                 out.append(screen(n))
             out.append(s.evaluation(f"eval_e2e_r{n}{_suffix(seed)}",
                                     ["coach_macro", *(row(n, seed, labels) for labels in variants)]))
-    out += _full_lane()
+    for family, seeds in OTHER_SEEDS.items():
+        out += [stage for seed in seeds for stage in _other_lane(family, seed)]
     return out
 
 
-def _full_lane() -> list[dict]:
-    """The FullModel's round 0 (e2e_macro_shipped's) and its rounds with the lane's labels."""
-    lanes = FAMILIES["full"][0]
-    out = [e2e_macro.train(seed, e2e_macro_shipped.workdir_base("full"), e2e_macro_shipped.INIT,
-                           "full") for seed in FULL_SEEDS]
+def _other_lane(family: str, seed: int) -> list[dict]:
+    """A family's round 0 for one training seed (e2e_macro_shipped's stages, its screen and
+    protocol rows), then its rounds with the lane's labels; the FullModel's seed 0 screens
+    each round's targets, the behaviour-cloning control has none to screen."""
+    out = e2e_macro_shipped._family(family, [seed])
     for n in range(1, ROUNDS + 1):
-        for seed in FULL_SEEDS:
-            out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
-                         config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
-                    for lane in lanes]
-            out.append(train(n, seed, LANE, "full"))
-            if seed == 0:
-                out.append(screen(n, "full", (LANE,)))
-            out.append(s.evaluation(f"eval_full_e2e_r{n}{_suffix(seed)}",
-                                    ["coach_macro", row(n, seed, LANE, "full")]))
+        out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
+                for lane in FAMILIES[family][0]]
+        out.append(train(n, seed, LANE, family))
+        if seed == 0 and family == "full":
+            out.append(screen(n, family, (LANE,)))
+        out.append(s.evaluation(f"eval_{family}_e2e_r{n}{_suffix(seed)}",
+                                ["coach_macro", row(n, seed, LANE, family)]))
     return out
