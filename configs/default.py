@@ -51,7 +51,8 @@ def get_config(arg=None):
     # `upweight` times per epoch, the others once (a data mix that keeps every episode)
     config.data.action_labels = "executed"  # DT/BC targets on closed-loop episodes that hold
     # the coach's labels: "executed" (what was done), "expert" (the coach's actions, DAgger) or
-    # "expert_steer" (the coach's steer, the rest as executed); coach episodes: their actions
+    # "expert_steer" (the coach's steer, the rest as executed), "expert_steer_drift" (its steer
+    # and its drift decision, the rest as executed); coach episodes: their actions
     config.data.advantage_horizon = 0.0  # > 0 (metres): weight each training step's loss by
     # exp(A / advantage_beta), at most advantage_max_weight, where A is how many steps sooner
     # than the training data's median at the same track position it covered the next

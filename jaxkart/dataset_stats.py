@@ -12,6 +12,14 @@ numbers for a whole store are in its last row: the "coach episodes in the datase
 controller trained on it is compared with. `--by KEY[:WIDTH]` splits each setting further by
 an episode's meta.json field (numbers binned WIDTH wide: hold_steps:5 puts 0-4, 5-9, ... apart),
 for example by the drift-hold exploration's hold length.
+
+`--onsets WIDTH` prints, per store, where along the track its laps start their drifts: for
+each WIDTH-metre stretch (by the distance driven, the rewards' sum), the share of the store's
+laps with a drift onset there, as executed and (closed-loop stores) by the coach's own labels.
+Where a learner skips a drift its data's coach starts, the two columns part.
+
+    python -m jaxkart.dataset_stats data/lighthouse_hold_macro_start data/closed_loop/e2m_r1 \
+        --onsets 20
 """
 
 from __future__ import annotations
@@ -86,6 +94,50 @@ def _row(store_dir, key, metas, by=None) -> dict:
             **({by[0]: key[3]} if by else {})}
 
 
+def drift_onsets(actions: np.ndarray, rewards: np.ndarray, width: float) -> set[int]:
+    """The WIDTH-metre stretches (their first metre) where drifts start: a step whose drift
+    flag is set and its predecessor's not; distance driven = the sum of (reward + 1), the
+    reward being progress minus one per step."""
+    drift = np.asarray(actions)[:, 2] > 0.5
+    starts = np.flatnonzero(drift & ~np.r_[False, drift[:-1]])
+    distance = np.cumsum(np.asarray(rewards, np.float64) + 1.0)
+    return {int(distance[s] // width * width) for s in starts}
+
+
+def onset_rows(store_dir: str, width: float, min_share: float = 0.1) -> list[dict]:
+    """Per stretch of the track: the share of laps starting a drift there, executed and by the
+    coach's labels (None where the store holds none); stretches below min_share in both left
+    out."""
+    executed, labelled, laps, with_labels = defaultdict(int), defaultdict(int), 0, 0
+    for episode in episode_store.EpisodeStore(store_dir):
+        laps += 1
+        rewards = episode.array("rewards")
+        for stretch in drift_onsets(episode.array("actions"), rewards, width):
+            executed[stretch] += 1
+        if "expert_actions" in episode.meta.get("arrays", ()):
+            with_labels += 1
+            for stretch in drift_onsets(episode.array("expert_actions"), rewards, width):
+                labelled[stretch] += 1
+    rows = []
+    for stretch in sorted(set(executed) | set(labelled)):
+        row = {"store": store_dir, "from_m": stretch, "laps": laps,
+               "executed": executed[stretch] / laps,
+               "coach_labels": labelled[stretch] / with_labels if with_labels else None}
+        if max(row["executed"], row["coach_labels"] or 0.0) >= min_share:
+            rows.append(row)
+    return rows
+
+
+def onsets_markdown(rows: list[dict], width: float) -> str:
+    lines = [f"| store | stretch (m) | laps | drift starts there, executed | by the coach's "
+             f"labels |", "|---|---|---|---|---|"]
+    for r in rows:
+        label = "-" if r["coach_labels"] is None else f"{r['coach_labels']:.0%}"
+        lines.append(f"| {r['store']} | {r['from_m']}-{r['from_m'] + width:g} | {r['laps']} | "
+                     f"{r['executed']:.0%} | {label} |")
+    return "\n".join(lines)
+
+
 def markdown(rows: list[dict], by: str | None = None) -> str:
     def fmt(x, digits=1):
         return "-" if x is None else (f"{x:.{digits}f}" if isinstance(x, float) else str(x))
@@ -105,7 +157,18 @@ def markdown(rows: list[dict], by: str | None = None) -> str:
 
 def main(argv=None) -> int:
     args = list(argv if argv is not None else sys.argv[1:])
-    by_text = None
+    by_text, onsets = None, None
+    if "--onsets" in args:
+        i = args.index("--onsets")
+        try:
+            onsets = float(args[i + 1])
+            if onsets <= 0:
+                raise ValueError
+        except (IndexError, ValueError):
+            print("error: --onsets needs a stretch length in metres > 0, e.g. --onsets 20",
+                  file=sys.stderr)
+            return 2
+        del args[i:i + 2]
     if "--by" in args:
         i = args.index("--by")
         if i + 1 >= len(args):
@@ -114,8 +177,8 @@ def main(argv=None) -> int:
         by_text = args[i + 1]
         del args[i:i + 2]
     if not args:
-        print("usage: python -m jaxkart.dataset_stats STORE [STORE ...] [--by KEY[:WIDTH]]",
-              file=sys.stderr)
+        print("usage: python -m jaxkart.dataset_stats STORE [STORE ...] [--by KEY[:WIDTH]] "
+              "[--onsets METRES]", file=sys.stderr)
         return 2
     try:
         by = parse_by(by_text)
@@ -125,11 +188,11 @@ def main(argv=None) -> int:
     rows = []
     for store in args:
         try:
-            rows += store_rows(store, by)
+            rows += onset_rows(store, onsets) if onsets else store_rows(store, by)
         except FileNotFoundError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    print(markdown(rows, by[0] if by else None))
+    print(onsets_markdown(rows, onsets) if onsets else markdown(rows, by[0] if by else None))
     return 0
 
 

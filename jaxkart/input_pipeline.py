@@ -42,7 +42,7 @@ SEQUENCE_KEYS = ("velocity", "rotation", "actions", "returns_to_go")
 # data.action_labels: what a DT or BC learns to output where a closed-loop episode holds the
 # coach's labels: the executed actions (the ODT way: true rewards, hindsight returns), the coach's
 # actions (DAgger), or the coach's steer only (DAgger for the steering head).
-ACTION_LABELS = ("executed", "expert", "expert_steer")
+ACTION_LABELS = ("executed", "expert", "expert_steer", "expert_steer_drift")
 
 
 class DataError(ValueError):
@@ -363,7 +363,9 @@ def target_actions(episode: episode_store.Episode, start: int, stop: int,
                    action_labels: str) -> np.ndarray:
     """The training targets of steps [start, stop): the executed actions, or where a
     closed-loop episode stored the coach's labels ("expert_actions"), the coach's actions
-    ("expert": all four; "expert_steer": the steer only, the rest as executed)."""
+    ("expert": all four; "expert_steer": the steer only, the rest as executed;
+    "expert_steer_drift": the steer and the coach's own drift decision, acceleration and brake
+    as executed)."""
     executed = np.asarray(episode.array("actions")[start:stop], np.float32)
     if "expert_actions" not in episode.meta.get("arrays", ()):
         return executed  # the coach drove: its actions are the labels
@@ -371,7 +373,8 @@ def target_actions(episode: episode_store.Episode, start: int, stop: int,
     if action_labels == "expert":
         return expert
     out = executed.copy()
-    out[:, 0] = expert[:, 0]
+    labelled = [0, 2] if action_labels == "expert_steer_drift" else [0]
+    out[:, labelled] = expert[:, labelled]
     return out
 
 

@@ -243,6 +243,14 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
                           "--config.data.action_labels=expert_steer"]
         assert "e2x" not in next(a for a in ode["args"] if "data.store" in a)
         assert f"data/closed_loop/e2x_r{n}" in next(a for a in dagger["args"] if "data.store" in a)
+        # DAgger's labels for the drift decision too: the same data as the steer's, from the
+        # same round before, into its own workdir
+        both = by_name[f"drift_e2e_r{n}_expert_drift"]
+        assert [a for a in both["args"] if "action_labels" in a][-1] == (
+            "--config.data.action_labels=expert_steer_drift")
+        assert ([a for a in both["args"] if "data.store" in a or "init_from" in a]
+                == [a for a in dagger["args"] if "data.store" in a or "init_from" in a])
+        assert len({ode["workdir"], dagger["workdir"], both["workdir"]}) == 3
         # the screen (race seeds 9000+) before the protocol's rows
         assert names.index(f"screen_e2e_r{n}") < names.index(f"eval_e2e_r{n}")
         screen = by_name[f"screen_e2e_r{n}"]["args"]
@@ -306,8 +314,25 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
                 rows = by_name[evaluation]["args"][1].split(",")
                 assert rows[-1].startswith(f"{model}_e2e_r{n}_expert_s{seed}=dt:"
                                            f"{train['workdir']}#")
+    # the drift-label variant's own rounds: its round before drives, its data adds up
+    for n in range(2, e2e_rounds.DRIFT_LABEL_ROUNDS + 1):
+        train = by_name[f"drift_e2e_r{n}_expert_drift"]
+        before = e2e_rounds.workdir(n - 1, 0, "expert_drift")
+        assert f"--config.init_from={before}" in train["args"]
+        stores = next(a for a in train["args"] if "data.store" in a).split("=", 1)[1].split(",")
+        assert {"data/closed_loop/e2m_r1", "data/closed_loop/e2x_r1",
+                f"data/closed_loop/d2m_r{n}", f"data/closed_loop/d2x_r{n}"} <= set(stores)
+        for lane in ("d2m", "d2x"):
+            assert names.index(f"collect_{lane}_r{n}") < names.index(train["name"])
+            config = dagger_collect.get_config(f"{lane}{n}")
+            assert config.schedule[0]["learner"] == f"dt:{before}"
+            seeds.add(config.base_seed)
+        screen = by_name[f"screen_e2e_r{n}_drift"]["args"][1]
+        assert f"dt:{before}#" in screen and f"dt:{train['workdir']}#" in screen
     runs = len(e2e_rounds.SEEDS) + sum(map(len, e2e_rounds.OTHER_SEEDS.values()))
-    assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs  # no two collections share race seeds
+    drift_label = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1)
+    # no two collections share race seeds
+    assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs + drift_label
     with pytest.raises(ValueError, match="e2mN"):
         dagger_collect.get_config("e2m0")
 
@@ -444,6 +469,10 @@ def test_action_labels_pick_the_coach_labels_on_closed_loop_episodes(tmp_path):
                                                action_labels="expert_steer")[0]
     np.testing.assert_array_equal(steer_only["target_actions"][:, 0], expert[:, 0])
     np.testing.assert_array_equal(steer_only["target_actions"][:, 1:], executed[:, 1:])
+    steer_drift = input_pipeline.SequenceSource(ref, [(0, 0, 8)], 8,
+                                                action_labels="expert_steer_drift")[0]
+    np.testing.assert_array_equal(steer_drift["target_actions"][:, [0, 2]], expert[:, [0, 2]])
+    np.testing.assert_array_equal(steer_drift["target_actions"][:, [1, 3]], executed[:, [1, 3]])
     # A coach episode (no labels stored): its own actions are the targets.
     coach = input_pipeline.SequenceSource(coach_ref, [(0, 0, 8)], 8, action_labels="expert")[0]
     np.testing.assert_array_equal(coach["target_actions"], coach["actions"])

@@ -13,7 +13,12 @@ batch 8, the best tenth by return counting three times):
   laps, each step's executed action as its target, with its true return-to-go;
 - drift_e2e_rN_expert[_sS], DAgger's labels: the same and the noisy laps too, the coach's
   steer as the steer target wherever the DT drove (the recipe's data.action_labels), the
-  executed drift and acceleration.
+  executed drift and acceleration;
+- drift_e2e_rN_expert_drift[_sS] (seed 0), DAgger's labels for the drift decision too: the
+  same data, the coach's steer and its own drift decision (no hold: with the macro at
+  inference only the onsets count) as targets wherever the DT drove (expert_steer_drift).
+  Session 20 found the DTs skip drifts that the coach, on the DT's own line, starts
+  (`python -m jaxkart.dataset_stats data/closed_loop/e2m_r1 --onsets 20`).
 Then a screen on race seeds 9000+ (10 runs) beside the round before, and the screen's pick on
 the protocol (20 runs, seeds 1234+, the closed-loop lane's evaluation directory). After the
 DriftModel's seeds, the FullModel (e2e_macro_shipped's full_e2e_shipped[_sS], its acceleration
@@ -44,12 +49,17 @@ TARGETS = (300, 340)  # the screen's targets: round 0's pick, and the rollouts' 
 # By round 1's seed-0 screen (session 19, runs/screen/e2e_r1, 10 runs on seeds 9000+; round 0
 # at 300: 589, mean 589.6, 10/10): drift_e2e_r1 at 300 588 (mean 591.5) and at 340 588 (mean
 # 590.2), both 10/10; drift_e2e_r1_expert at 300 589.5 with 9/10, at 340 589.5 (mean 593) 10/10.
-PICKED = {"executed": 340, "expert": 340}
+PICKED = {"executed": 340, "expert": 340, "expert_drift": 340}
 # The FullModel's round 1, by its own screen (session 19, runs/screen/full_e2e_r1; round 0 at
 # 300: 591, 10/10): target 300 595.5 (mean 596.1), 340 597 (mean 597.1), both 10/10.
 FULL_PICKED = 300
 BC_PICKED = 300  # it plays with no return: e2e_macro_shipped's row, its target ignored
-ROW = {"executed": "{model}_e2e_r{n}_s{seed}", "expert": "{model}_e2e_r{n}_expert_s{seed}"}
+ROW = {"executed": "{model}_e2e_r{n}_s{seed}", "expert": "{model}_e2e_r{n}_expert_s{seed}",
+       "expert_drift": "{model}_e2e_r{n}_drift_s{seed}"}
+# each variant's workdir tail, and its training's data.action_labels (None: the recipe's own,
+# expert_steer)
+TAIL = {"executed": "", "expert": "_expert", "expert_drift": "_expert_drift"}
+LABELS = {"executed": "executed", "expert": None, "expert_drift": "expert_steer_drift"}
 
 
 def _suffix(seed: int) -> str:
@@ -61,11 +71,14 @@ def workdir(n: int, seed: int = 0, labels: str = "executed", family: str = "drif
     labels "expert": round n's DAgger-labelled control."""
     if n == 0:
         return e2e_macro.workdir(seed, e2e_macro_shipped.workdir_base(family))
-    tail = "_expert" if labels == "expert" else ""
-    return f"{paths.CLOSED}/{family}_e2e_r{n}{tail}{_suffix(seed)}"
+    return f"{paths.CLOSED}/{family}_e2e_r{n}{TAIL[labels]}{_suffix(seed)}"
 
 
 LANE = "expert"  # the variant the lane goes on from: its seed-0 protocol rows' better
+# The drift-label variant's own rounds (seed 0): from round 2 on its round N-1 drives the
+# rollouts (d2mN, d2xN) and its training continues from it, its labels expert_steer_drift.
+DRIFT_LABEL_ROUNDS = 2
+DRIFT_LABEL = "expert_drift"
 
 
 def learner(n: int, seed: int = 0, family: str = "drift") -> str:
@@ -74,24 +87,35 @@ def learner(n: int, seed: int = 0, family: str = "drift") -> str:
     return workdir(n, seed, LANE, family)
 
 
+def drift_label_learner(n: int, seed: int = 0) -> str:
+    """Who drives the drift-label variant's round n + 1: its round n (round 1's rollouts are
+    the lane's, by round 0)."""
+    return workdir(n, seed, DRIFT_LABEL) if n >= 1 else learner(0, seed)
+
+
 def stores(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> str:
     lanes = FAMILIES[family][0]
-    rollouts = lanes if labels == "expert" else lanes[:1]
+    rollouts = lanes[:1] if labels == "executed" else lanes
+
+    def lanes_of(r: int):  # the drift-label variant's own rollouts from round 2 on
+        return ("d2m", "d2x") if labels == DRIFT_LABEL and r >= 2 else rollouts
     return ",".join([paths.HOLD_MACRO, paths.HOLD_START]
                     + [f"{paths.DAGGER_DATA}/{lane}_r{r}{_suffix(seed)}"
-                       for r in range(1, n + 1) for lane in rollouts])
+                       for r in range(1, n + 1) for lane in lanes_of(r)])
 
 
 def train(n: int, seed: int = 0, labels: str = "executed", family: str = "drift") -> dict:
     r = workdir(n, seed, labels, family)
-    label_args = ["--config.data.action_labels=executed"] if labels == "executed" else []
+    start = drift_label_learner(n - 1, seed) if labels == DRIFT_LABEL else learner(n - 1, seed,
+                                                                                   family)
+    label_args = [f"--config.data.action_labels={LABELS[labels]}"] if LABELS[labels] else []
     return volume.train(
         r.rsplit("/", 1)[-1], *volume.END_TO_END, f"--config.train.steps={ROUND_STEPS}",
         "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
         "--config.data.upweight_fraction=0.1", "--config.data.upweight=3",
         f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}", *label_args,
         *e2e_macro.FAMILY_ARGS[family],
-        workdir=r, store=stores(n, seed, labels, family), init_from=learner(n - 1, seed, family))
+        workdir=r, store=stores(n, seed, labels, family), init_from=start)
 
 
 def _name(n: int, seed: int, labels: str, family: str) -> str:
@@ -138,8 +162,27 @@ def stages():
                 out.append(screen(n))
             out.append(s.evaluation(f"eval_e2e_r{n}{_suffix(seed)}",
                                     ["coach_macro", *(row(n, seed, labels) for labels in variants)]))
+    out += _drift_label_lane()
     for family, seeds in OTHER_SEEDS.items():
         out += [stage for seed in seeds for stage in _other_lane(family, seed)]
+    return out
+
+
+def _drift_label_lane() -> list[dict]:
+    """The drift-label variant's rounds 2.. (seed 0): its own rollouts, its training on all
+    rounds' data, a screen beside its round before; no protocol row until a screen says so."""
+    out = []
+    for n in range(2, DRIFT_LABEL_ROUNDS + 1):
+        out += [dict(name=f"collect_{lane}_r{n}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}")
+                for lane in ("d2m", "d2x")]
+        out.append(train(n, 0, DRIFT_LABEL))
+        before, now = (controllers(r, 0, DRIFT_LABEL, TARGETS) for r in (n - 1, n))
+        out.append(dict(name=f"screen_e2e_r{n}_drift", run="evaluate",
+                        args=["--controllers", ",".join(["coach_drift", "coach_macro", *before,
+                                                          *now]),
+                              "--runs", "10", "--base_seed", "9000",
+                              "--out", f"runs/screen/e2e_r{n}_drift"]))
     return out
 
 
