@@ -129,8 +129,8 @@ def onset_rows(store_dir: str, width: float, min_share: float = 0.1) -> list[dic
 
 
 def onsets_markdown(rows: list[dict], width: float) -> str:
-    lines = [f"| store | stretch (m) | laps | drift starts there, executed | by the coach's "
-             f"labels |", "|---|---|---|---|---|"]
+    lines = ["| store | stretch (m) | laps | drift starts there, executed | by the coach's "
+             "labels |", "|---|---|---|---|---|"]
     for r in rows:
         label = "-" if r["coach_labels"] is None else f"{r['coach_labels']:.0%}"
         lines.append(f"| {r['store']} | {r['from_m']}-{r['from_m'] + width:g} | {r['laps']} | "
