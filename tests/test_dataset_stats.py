@@ -1,4 +1,4 @@
-"""python -m jaxkart.dataset_stats: steps, returns and the kart's top speed per setting."""
+"""python -m jaxkart.dataset_stats: steps, returns and the kart's top speed per setting; where drifts start along the track."""
 
 from __future__ import annotations
 

@@ -329,6 +329,14 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
             seeds.add(config.base_seed)
         screen = by_name[f"screen_e2e_r{n}_drift"]["args"][1]
         assert f"dt:{before}#" in screen and f"dt:{train['workdir']}#" in screen
+    # the fast laps alone: round 1's model on round 1's data, its best quarter by return
+    top, round1 = by_name["drift_e2e_r1_top"], by_name["drift_e2e_r1_expert"]
+    assert f"--config.init_from={e2e_rounds.learner(1)}" in top["args"]
+    assert f"--config.data.top_fraction={e2e_rounds.TOP_FRACTION}" in top["args"]
+    assert ([a for a in top["args"] if "data.store" in a]
+            == [a for a in round1["args"] if "data.store" in a])
+    assert names.index("drift_e2e_r1_top") < names.index("screen_e2e_r1_top")
+    assert f"dt:{top['workdir']}#" in by_name["screen_e2e_r1_top"]["args"][1]
     runs = len(e2e_rounds.SEEDS) + sum(map(len, e2e_rounds.OTHER_SEEDS.values()))
     drift_label = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1)
     # no two collections share race seeds

@@ -27,7 +27,7 @@ by seed, each from its own round 0 through the same rounds with the lane's label
 rollouts f2mN[_sS], f2xN[_sS] and b2mN[_sS], b2xN[_sS]).
 """
 
-from configs.lighthouse import e2e_macro, e2e_macro_shipped, paths
+from configs.lighthouse import dt, e2e_macro, e2e_macro_shipped, paths
 from configs.lighthouse import stages as s
 from configs.tracks import volume
 
@@ -79,6 +79,11 @@ LANE = "expert"  # the variant the lane goes on from: its seed-0 protocol rows' 
 # rollouts (d2mN, d2xN) and its training continues from it, its labels expert_steer_drift.
 DRIFT_LABEL_ROUNDS = 2
 DRIFT_LABEL = "expert_drift"
+# The fast laps alone: the lane's round-1 model trained TOP_STEPS more on the best TOP_FRACTION
+# of round 1's training laps by return (data.top_fraction; the macro coach's laps below 580
+# steps drift where the DT does not: docs/closed_loop.md, session 20).
+TOP_FRACTION = 0.25
+TOP_STEPS = 500
 
 
 def learner(n: int, seed: int = 0, family: str = "drift") -> str:
@@ -162,9 +167,46 @@ def stages():
                 out.append(screen(n))
             out.append(s.evaluation(f"eval_e2e_r{n}{_suffix(seed)}",
                                     ["coach_macro", *(row(n, seed, labels) for labels in variants)]))
-    out += _drift_label_lane()
+    out += _drift_label_lane() + _top_lane()
     for family, seeds in OTHER_SEEDS.items():
         out += [stage for seed in seeds for stage in _other_lane(family, seed)]
+    return out
+
+
+def top_workdir(seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_e2e_r1_top{_suffix(seed)}"
+
+
+# By its seed-0 screen (session 20, runs/screen/e2e_r1, seeds 9000+): target 300 585, mean 585,
+# 10/10 (drift share 0.115); 340 589, 9/10.
+TOP_PICKED = 300
+
+
+def top_row(seed: int, targets=(TOP_PICKED,), name: str = "DriftModel_e2e_r1_top_s{seed}"):
+    hold, cooldown = dt.MACRO
+    return [f"{name.format(seed=seed, t=t)}=dt:{top_workdir(seed)}#target={t}#hold={hold}"
+            f"#cooldown={cooldown}" for t in targets]
+
+
+def _top_lane() -> list[dict]:
+    """Each seed's round-1 model on the best TOP_FRACTION of its round 1's laps; seed 0's
+    screen beside round 1 picks the target, then each seed's protocol row."""
+    out = []
+    for seed in SEEDS:
+        base = train(1, seed, LANE)
+        out.append(dict(base, name=top_workdir(seed).rsplit("/", 1)[-1], workdir=top_workdir(seed),
+                        args=[*(a for a in base["args"] if not a.startswith("--config.init_from=")),
+                              f"--config.init_from={learner(1, seed)}",
+                              f"--config.data.top_fraction={TOP_FRACTION}",
+                              f"--config.train.steps={TOP_STEPS}"]))
+        if seed == 0:
+            rows = [*controllers(1, 0, LANE, TARGETS),
+                    *top_row(0, TARGETS, "DriftModel_e2e_r1_top_t{t}")]
+            out.append(dict(name="screen_e2e_r1_top", run="evaluate",
+                            args=["--controllers", ",".join(["coach_drift", "coach_macro", *rows]),
+                                  "--runs", "10", "--base_seed", "9000",
+                                  "--out", "runs/screen/e2e_r1"]))  # beside round 1's screen
+        out.append(s.evaluation(f"eval_e2e_r1_top{_suffix(seed)}", ["coach_macro", *top_row(seed)]))
     return out
 
 
