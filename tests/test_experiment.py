@@ -337,8 +337,25 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
             == [a for a in round1["args"] if "data.store" in a])
     assert names.index("drift_e2e_r1_top") < names.index("screen_e2e_r1_top")
     assert f"dt:{top['workdir']}#" in by_name["screen_e2e_r1_top"]["args"][1]
+    for seed in e2e_rounds.SEEDS[1:]:  # each seed's own round 1, its protocol row after it
+        top = by_name[f"drift_e2e_r1_top_s{seed}"]
+        assert f"--config.init_from={e2e_rounds.learner(1, seed)}" in top["args"]
+        assert names.index(top["name"]) < names.index(f"eval_e2e_r1_top_s{seed}")
+    for n in range(2, e2e_rounds.TOP_ROUNDS + 1):  # the fast-laps model drives its next round
+        top = by_name[f"drift_e2e_r{n}_top"]
+        assert f"--config.init_from={e2e_rounds.top_workdir(0, n - 1)}" in top["args"]
+        stores = next(a for a in top["args"] if "data.store" in a).split("=", 1)[1].split(",")
+        assert {"data/closed_loop/e2m_r1", f"data/closed_loop/t2m_r{n}",
+                f"data/closed_loop/t2x_r{n}"} <= set(stores)
+        for lane in ("t2m", "t2x"):
+            assert names.index(f"collect_{lane}_r{n}") < names.index(top["name"])
+            config = dagger_collect.get_config(f"{lane}{n}")
+            assert config.schedule[0]["learner"] == f"dt:{e2e_rounds.top_workdir(0, n - 1)}"
+            seeds.add(config.base_seed)
+        screen = by_name[f"screen_e2e_r{n}_top"]["args"][1]
+        assert f"dt:{e2e_rounds.top_workdir(0, n - 1)}#" in screen and f"dt:{top['workdir']}#" in screen
     runs = len(e2e_rounds.SEEDS) + sum(map(len, e2e_rounds.OTHER_SEEDS.values()))
-    drift_label = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1)
+    drift_label = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1) + 2 * (e2e_rounds.TOP_ROUNDS - 1)
     # no two collections share race seeds
     assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs + drift_label
     with pytest.raises(ValueError, match="e2mN"):

@@ -36,10 +36,11 @@ drives alone with the drift macro at E2E_TARGETS (its screen's target and above)
 perturbation; "e2x" with correlated steering noise (max sigma EXPLORE_NOISE), "e2m" without;
 "f2mN[_sS]" / "f2xN[_sS]" the same for that lane's FullModel, "b2mN[_sS]" / "b2xN[_sS]" for its
 behaviour-cloning control; "d2mN[_sS]" / "d2xN[_sS]" (N >= 2) for the DriftModel whose drift
-decision is labelled by the coach too (e2e_rounds.py's expert_drift variant, its round N-1).
+decision is labelled by the coach too (e2e_rounds.py's expert_drift variant, its round N-1);
+"t2mN[_sS]" / "t2xN[_sS]" (N >= 2) for its fast-laps model of round N-1 (drift_e2e_rN_top).
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
-b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000)
+b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -123,6 +124,10 @@ def _seeded_macro_lanes() -> dict:
         "d2m": (800_000, e2e_rounds.drift_label_learner, E2E_TARGETS, E2E_EPISODES, {}),
         "d2x": (900_000, e2e_rounds.drift_label_learner, E2E_TARGETS, E2E_EPISODES,
                 dict(steer_noise=EXPLORE_NOISE)),
+        "t2m": (1_000_000, lambda n, s: e2e_rounds.top_workdir(s, n), E2E_TARGETS,
+                E2E_EPISODES, {}),
+        "t2x": (1_100_000, lambda n, s: e2e_rounds.top_workdir(s, n), E2E_TARGETS,
+                E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE)),
     }
 
 

@@ -84,6 +84,9 @@ DRIFT_LABEL = "expert_drift"
 # steps drift where the DT does not: docs/closed_loop.md, session 20).
 TOP_FRACTION = 0.25
 TOP_STEPS = 500
+# From round 2 on (seed 0), the fast-laps model of round N-1 drives the rollouts (t2mN, t2xN),
+# they join the data, and training on its best TOP_FRACTION continues from it.
+TOP_ROUNDS = 2
 
 
 def learner(n: int, seed: int = 0, family: str = "drift") -> str:
@@ -173,8 +176,8 @@ def stages():
     return out
 
 
-def top_workdir(seed: int = 0) -> str:
-    return f"{paths.CLOSED}/drift_e2e_r1_top{_suffix(seed)}"
+def top_workdir(seed: int = 0, n: int = 1) -> str:
+    return f"{paths.CLOSED}/drift_e2e_r{n}_top{_suffix(seed)}"
 
 
 # By its seed-0 screen (session 20, runs/screen/e2e_r1, seeds 9000+): target 300 585, mean 585,
@@ -182,10 +185,11 @@ def top_workdir(seed: int = 0) -> str:
 TOP_PICKED = 300
 
 
-def top_row(seed: int, targets=(TOP_PICKED,), name: str = "DriftModel_e2e_r1_top_s{seed}"):
+def top_row(seed: int, targets=(TOP_PICKED,), name: str = "DriftModel_e2e_r{n}_top_s{seed}",
+            n: int = 1):
     hold, cooldown = dt.MACRO
-    return [f"{name.format(seed=seed, t=t)}=dt:{top_workdir(seed)}#target={t}#hold={hold}"
-            f"#cooldown={cooldown}" for t in targets]
+    return [f"{name.format(seed=seed, t=t, n=n)}=dt:{top_workdir(seed, n)}#target={t}"
+            f"#hold={hold}#cooldown={cooldown}" for t in targets]
 
 
 def _top_lane() -> list[dict]:
@@ -207,6 +211,26 @@ def _top_lane() -> list[dict]:
                                   "--runs", "10", "--base_seed", "9000",
                                   "--out", "runs/screen/e2e_r1"]))  # beside round 1's screen
         out.append(s.evaluation(f"eval_e2e_r1_top{_suffix(seed)}", ["coach_macro", *top_row(seed)]))
+    for n in range(2, TOP_ROUNDS + 1):
+        out += [dict(name=f"collect_{lane}_r{n}", run="collect",
+                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}")
+                for lane in ("t2m", "t2x")]
+        base = train(1, 0, LANE)
+        data = ",".join([stores(1, 0, LANE)] + [f"{paths.DAGGER_DATA}/{lane}_r{r}"
+                                                 for r in range(2, n + 1) for lane in ("t2m", "t2x")])
+        out.append(dict(base, name=top_workdir(0, n).rsplit("/", 1)[-1], workdir=top_workdir(0, n),
+                        args=[*(a for a in base["args"]
+                                if not a.startswith(("--config.init_from=", "--config.data.store="))),
+                              f"--config.data.store={data}",
+                              f"--config.init_from={top_workdir(0, n - 1)}",
+                              f"--config.data.top_fraction={TOP_FRACTION}",
+                              f"--config.train.steps={TOP_STEPS}"]))
+        rows = [row for r in (n - 1, n)
+                for row in top_row(0, TARGETS, "DriftModel_e2e_r{n}_top_t{t}", r)]
+        out.append(dict(name=f"screen_e2e_r{n}_top", run="evaluate",
+                        args=["--controllers", ",".join(["coach_drift", "coach_macro", *rows]),
+                              "--runs", "10", "--base_seed", "9000",
+                              "--out", "runs/screen/e2e_r1"]))
     return out
 
 
