@@ -314,6 +314,17 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
                 rows = by_name[evaluation]["args"][1].split(",")
                 assert rows[-1].startswith(f"{model}_e2e_r{n}_expert_s{seed}=dt:"
                                            f"{train['workdir']}#")
+    def own_round(n, train, before, lanes, screen_name):
+        """A variant's own round n: its round before drove the rollouts (collected first, on
+        race seeds of their own), and the screen plays both."""
+        for lane in lanes:
+            assert names.index(f"collect_{lane}_r{n}") < names.index(train["name"])
+            config = dagger_collect.get_config(f"{lane}{n}")
+            assert config.schedule[0]["learner"] == f"dt:{before}"
+            seeds.add(config.base_seed)
+        screen = by_name[screen_name]["args"][1]
+        assert f"dt:{before}#" in screen and f"dt:{train['workdir']}#" in screen
+
     # the drift-label variant's own rounds: its round before drives, its data adds up
     for n in range(2, e2e_rounds.DRIFT_LABEL_ROUNDS + 1):
         train = by_name[f"drift_e2e_r{n}_expert_drift"]
@@ -322,13 +333,7 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         stores = next(a for a in train["args"] if "data.store" in a).split("=", 1)[1].split(",")
         assert {"data/closed_loop/e2m_r1", "data/closed_loop/e2x_r1",
                 f"data/closed_loop/d2m_r{n}", f"data/closed_loop/d2x_r{n}"} <= set(stores)
-        for lane in ("d2m", "d2x"):
-            assert names.index(f"collect_{lane}_r{n}") < names.index(train["name"])
-            config = dagger_collect.get_config(f"{lane}{n}")
-            assert config.schedule[0]["learner"] == f"dt:{before}"
-            seeds.add(config.base_seed)
-        screen = by_name[f"screen_e2e_r{n}_drift"]["args"][1]
-        assert f"dt:{before}#" in screen and f"dt:{train['workdir']}#" in screen
+        own_round(n, train, before, ("d2m", "d2x"), f"screen_e2e_r{n}_drift")
     # the fast laps alone: round 1's model on round 1's data, its best quarter by return
     top, round1 = by_name["drift_e2e_r1_top"], by_name["drift_e2e_r1_expert"]
     assert f"--config.init_from={e2e_rounds.learner(1)}" in top["args"]
@@ -347,17 +352,11 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         stores = next(a for a in top["args"] if "data.store" in a).split("=", 1)[1].split(",")
         assert {"data/closed_loop/e2m_r1", f"data/closed_loop/t2m_r{n}",
                 f"data/closed_loop/t2x_r{n}"} <= set(stores)
-        for lane in ("t2m", "t2x"):
-            assert names.index(f"collect_{lane}_r{n}") < names.index(top["name"])
-            config = dagger_collect.get_config(f"{lane}{n}")
-            assert config.schedule[0]["learner"] == f"dt:{e2e_rounds.top_workdir(0, n - 1)}"
-            seeds.add(config.base_seed)
-        screen = by_name[f"screen_e2e_r{n}_top"]["args"][1]
-        assert f"dt:{e2e_rounds.top_workdir(0, n - 1)}#" in screen and f"dt:{top['workdir']}#" in screen
+        own_round(n, top, e2e_rounds.top_workdir(0, n - 1), ("t2m", "t2x"), f"screen_e2e_r{n}_top")
     runs = len(e2e_rounds.SEEDS) + sum(map(len, e2e_rounds.OTHER_SEEDS.values()))
-    drift_label = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1) + 2 * (e2e_rounds.TOP_ROUNDS - 1)
+    own_rounds = 2 * (e2e_rounds.DRIFT_LABEL_ROUNDS - 1) + 2 * (e2e_rounds.TOP_ROUNDS - 1)
     # no two collections share race seeds
-    assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs + drift_label
+    assert len(seeds) == 2 * e2e_rounds.ROUNDS * runs + own_rounds
     with pytest.raises(ValueError, match="e2mN"):
         dagger_collect.get_config("e2m0")
 

@@ -148,10 +148,22 @@ def screen(n: int, family: str = "drift", variants=tuple(ROW)) -> dict:
                                    (e2e_macro_shipped.PICKED[family],),
                                    r=workdir(n - 1, family=family))
     rows = [c for labels in variants for c in controllers(n, 0, labels, TARGETS, family)]
-    return dict(name=f"screen{tail}_e2e_r{n}", run="evaluate",
-                args=["--controllers", ",".join(["coach_drift", "coach_macro", *before, *rows]),
-                      "--runs", "10", "--base_seed", "9000",
-                      "--out", f"runs/screen/{family + '_' if tail else ''}e2e_r{n}"])
+    return _screen(f"screen{tail}_e2e_r{n}", [*before, *rows],
+                   f"runs/screen/{family + '_' if tail else ''}e2e_r{n}")
+
+
+def _collections(lanes, n: int, seed: int = 0) -> list[dict]:
+    """Round n's rollouts of a training seed, one stage per lane (dagger_collect.py)."""
+    return [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
+                 config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
+            for lane in lanes]
+
+
+def _screen(name: str, rows, out: str) -> dict:
+    """A screen on race seeds 9000+ (10 runs), beside the two coaches with the drift."""
+    return dict(name=name, run="evaluate",
+                args=["--controllers", ",".join(["coach_drift", "coach_macro", *rows]),
+                      "--runs", "10", "--base_seed", "9000", "--out", out])
 
 
 def stages():
@@ -161,9 +173,7 @@ def stages():
         for seed in SEEDS]
     for n in range(1, ROUNDS + 1):
         for seed in SEEDS:
-            out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
-                         config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
-                    for lane in ("e2m", "e2x")]
+            out += _collections(("e2m", "e2x"), n, seed)
             variants = tuple(ROW) if seed == 0 else LABELS_AFTER_SEED_0
             out += [train(n, seed, labels) for labels in variants]
             if seed == 0:
@@ -206,15 +216,10 @@ def _top_lane() -> list[dict]:
         if seed == 0:
             rows = [*controllers(1, 0, LANE, TARGETS),
                     *top_row(0, TARGETS, "DriftModel_e2e_r1_top_t{t}")]
-            out.append(dict(name="screen_e2e_r1_top", run="evaluate",
-                            args=["--controllers", ",".join(["coach_drift", "coach_macro", *rows]),
-                                  "--runs", "10", "--base_seed", "9000",
-                                  "--out", "runs/screen/e2e_r1"]))  # beside round 1's screen
+            out.append(_screen("screen_e2e_r1_top", rows, "runs/screen/e2e_r1"))  # beside round 1
         out.append(s.evaluation(f"eval_e2e_r1_top{_suffix(seed)}", ["coach_macro", *top_row(seed)]))
     for n in range(2, TOP_ROUNDS + 1):
-        out += [dict(name=f"collect_{lane}_r{n}", run="collect",
-                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}")
-                for lane in ("t2m", "t2x")]
+        out += _collections(("t2m", "t2x"), n)
         base = train(1, 0, LANE)
         data = ",".join([stores(1, 0, LANE)] + [f"{paths.DAGGER_DATA}/{lane}_r{r}"
                                                  for r in range(2, n + 1) for lane in ("t2m", "t2x")])
@@ -227,10 +232,7 @@ def _top_lane() -> list[dict]:
                               f"--config.train.steps={TOP_STEPS}"]))
         rows = [row for r in (n - 1, n)
                 for row in top_row(0, TARGETS, "DriftModel_e2e_r{n}_top_t{t}", r)]
-        out.append(dict(name=f"screen_e2e_r{n}_top", run="evaluate",
-                        args=["--controllers", ",".join(["coach_drift", "coach_macro", *rows]),
-                              "--runs", "10", "--base_seed", "9000",
-                              "--out", "runs/screen/e2e_r1"]))
+        out.append(_screen(f"screen_e2e_r{n}_top", rows, "runs/screen/e2e_r1"))
     return out
 
 
@@ -239,16 +241,10 @@ def _drift_label_lane() -> list[dict]:
     rounds' data, a screen beside its round before; no protocol row until a screen says so."""
     out = []
     for n in range(2, DRIFT_LABEL_ROUNDS + 1):
-        out += [dict(name=f"collect_{lane}_r{n}", run="collect",
-                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}")
-                for lane in ("d2m", "d2x")]
+        out += _collections(("d2m", "d2x"), n)
         out.append(train(n, 0, DRIFT_LABEL))
         before, now = (controllers(r, 0, DRIFT_LABEL, TARGETS) for r in (n - 1, n))
-        out.append(dict(name=f"screen_e2e_r{n}_drift", run="evaluate",
-                        args=["--controllers", ",".join(["coach_drift", "coach_macro", *before,
-                                                          *now]),
-                              "--runs", "10", "--base_seed", "9000",
-                              "--out", f"runs/screen/e2e_r{n}_drift"]))
+        out.append(_screen(f"screen_e2e_r{n}_drift", [*before, *now], f"runs/screen/e2e_r{n}_drift"))
     return out
 
 
@@ -258,9 +254,7 @@ def _other_lane(family: str, seed: int) -> list[dict]:
     each round's targets, the behaviour-cloning control has none to screen."""
     out = e2e_macro_shipped._family(family, [seed])
     for n in range(1, ROUNDS + 1):
-        out += [dict(name=f"collect_{lane}_r{n}{_suffix(seed)}", run="collect",
-                     config=f"configs/lighthouse/dagger_collect.py:{lane}{n}{_suffix(seed)}")
-                for lane in FAMILIES[family][0]]
+        out += _collections(FAMILIES[family][0], n, seed)
         out.append(train(n, seed, LANE, family))
         if seed == 0 and family == "full":
             out.append(screen(n, family, (LANE,)))
