@@ -46,6 +46,9 @@ def get_config(arg=None):
     config.data.split_seed = 0  # seed of the episode-level train/validation split
     config.data.top_fraction = 1.0  # keep only this best fraction of the TRAINING episodes by
     # return (top-% behaviour cloning; 1: all); validation keeps its episodes
+    config.data.top_exempt = ""  # stores of data.store (comma-separated) whose training
+    # episodes are all kept: data.top_fraction ranks only the other stores' (a learner's
+    # DAgger-labelled rollouts beside the best of the coach's laps)
     config.data.upweight_fraction = 0.0  # with data.upweight > 1: the training windows of this
     config.data.upweight = 1  # best fraction of the (kept) training episodes by return appear
     # `upweight` times per epoch, the others once (a data mix that keeps every episode)

@@ -535,12 +535,33 @@ def episode_splits(config) -> tuple[list[EpisodeRef], list[EpisodeRef]]:
     """The config's episodes (data.store, data.episode_filter) split by data.split_seed.
 
     With data.top_fraction < 1 only the best training episodes by return are kept (top-% behaviour
-    cloning); the validation split is the same as without it.
+    cloning), among those of the stores data.top_exempt does not name (its stores' are all
+    kept); the validation split is the same as without it.
     """
     episodes = list_episodes(config.data.store, config.data.episode_filter,
                              image_shape=config.model.image_shape)
     train, val = split_episodes(episodes, config.data.val_fraction, config.data.split_seed)
-    return top_by_return(train, config.data.top_fraction), val
+    exempt = exempt_stores(config.data.store, config.data.top_exempt)
+    ranked = top_by_return([e for e in train if _norm(e.store) not in exempt],
+                           config.data.top_fraction)
+    keep = {(e.store, e.name) for e in ranked}
+    return [e for e in train if _norm(e.store) in exempt or (e.store, e.name) in keep], val
+
+
+def _norm(store: str) -> str:
+    return os.path.normpath(store)
+
+
+def exempt_stores(stores: str, exempt: str) -> set[str]:
+    """data.top_exempt's stores (comma-separated, each one of data.store's), normalised: all
+    their training episodes stay whatever data.top_fraction keeps of the other stores'."""
+    names = {_norm(s) for s in parse_stores(stores)}
+    out = {_norm(s) for s in parse_stores(exempt)}
+    unknown = sorted(out - names)
+    if unknown:
+        raise DataError(f"data.top_exempt names {unknown[0]}, which is not one of data.store's "
+                        f"stores ({', '.join(sorted(names))}): add it to data.store or drop it")
+    return out
 
 
 def create_splits(config, embeddings: Mapping[str, np.ndarray] | str | None = None) -> Splits:

@@ -361,6 +361,73 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         dagger_collect.get_config("e2m0")
 
 
+def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter():
+    from configs.lighthouse import dagger_collect, e2e_top
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_top.py")
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    assert len(names) == len(by_name) and names[:2] == ["collect_hold_macro",
+                                                        "collect_hold_macro_start"]
+    committed = ROOT / e2e_top.COMMITTED_R1 / "model.json"
+    assert '"DriftModel_e2e_r1_expert_s0"' in committed.read_text()  # the start is in the repo
+
+    def arg(stage, field):
+        [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
+        return value
+
+    seeds = {}  # race seed -> the collection that drives it
+    for stage in experiment.load_stages("configs/lighthouse/e2e_rounds.py") + stages:
+        if stage["run"] == "collect" and stage["name"] not in seeds.values():
+            for spec in collect.expand_schedule(load_config(stage["config"])):
+                assert seeds.setdefault(spec.seed, stage["name"]) == stage["name"], spec.seed
+    assert not set(seeds) & set(range(1234, 1254))  # never the protocol's races
+    for seed in e2e_top.SEEDS:
+        tail = f"_s{seed}" if seed else ""
+        first = by_name[f"drift_top_c0{tail}"]
+        assert arg(first, "init_from") == e2e_top.start(seed)
+        assert arg(first, "data.store") == ",".join(e2e_top.COACH_STORES)
+        assert arg(first, "data.top_fraction") == str(e2e_top.TOP_FRACTION)
+        assert not any("top_exempt" in a for a in first["args"])
+        if seed:  # its round-1 DriftModel is trained first, by e2e_rounds' recipe
+            round1 = by_name[f"drift_e2e_r1_expert{tail}"]
+            assert round1["workdir"] == e2e_top.start(seed)
+            assert names.index(round1["name"]) < names.index(first["name"])
+        for n in range(1, e2e_top.ROUNDS + 1):
+            train = by_name[f"drift_top_c{n}{tail}"]
+            assert arg(train, "init_from") == e2e_top.workdir(n - 1, seed)
+            mine = [f"data/closed_loop/{lane}_r{r}{tail}" for r in range(1, n + 1)
+                    for lane in ("tcm", "tcx")]
+            assert arg(train, "data.store").split(",") == [*e2e_top.COACH_STORES, *mine]
+            assert arg(train, "data.top_exempt").split(",") == mine  # every rollout kept
+            assert arg(train, "data.action_labels") == "expert_steer"
+            assert arg(train, "seed") == str(seed) and arg(train, "train.steps") == "500"
+            aw = by_name.get(f"drift_top_c{n}_aw{tail}")  # the same round, pieces weighted
+            assert (aw is not None) == (n <= e2e_top.AW_ROUNDS)
+            if aw:
+                assert aw["workdir"] == e2e_top.aw_workdir(n, seed) != train["workdir"]
+                assert [a for a in aw["args"] if "top_" not in a and "advantage" not in a] == [
+                    a for a in train["args"] if "top_" not in a]
+                assert arg(aw, "data.advantage_horizon") == "80"
+            for lane in ("tcm", "tcx"):
+                collection = f"collect_{lane}_r{n}{tail}"
+                assert names.index(collection) < names.index(train["name"])
+                config = dagger_collect.get_config(f"{lane}{n}{tail}")
+                assert config.schedule[0]["learner"] == f"dt:{e2e_top.workdir(n - 1, seed)}"
+                assert config.store == f"data/closed_loop/{lane}_r{n}{tail}"
+        rows = by_name[f"eval_top_c{tail}"]["args"][1].split(",")
+        wanted = [f"DriftModel_top_c0_s{seed}=dt:{e2e_top.workdir(0, seed)}#target=300#"]
+        for n in range(1, e2e_top.ROUNDS + 1):
+            wanted.append(f"DriftModel_top_c{n}_s{seed}=dt:{e2e_top.workdir(n, seed)}#target=300#")
+            if n <= e2e_top.AW_ROUNDS:
+                wanted.append(f"DriftModel_top_c{n}_aw_s{seed}="
+                              f"dt:{e2e_top.aw_workdir(n, seed)}#target=300#")
+        assert len(rows) == 4 + len(wanted) and all(
+            r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
+    screen = by_name["screen_top_c"]["args"]
+    assert screen[screen.index("--base_seed") + 1] == "9000"
+    assert all(f"dt:{e2e_top.workdir(n)}#" in screen[1] for n in range(e2e_top.ROUNDS + 1))
+
+
 def test_the_macro_recipes_train_each_family_and_seed_alike():
     """The other macro recipes' data and stores; DriftModel, FullModel and BC of each seed of
     the final recipe: the same data, steps, start and seed; BC differs from the FullModel in

@@ -303,6 +303,31 @@ def test_top_fraction_keeps_the_best_training_episodes_by_return(store):
         input_pipeline.episode_splits(config)
 
 
+def test_top_exempt_stores_keep_every_training_episode_beside_the_best_of_the_others(
+        store, tmp_path):
+    other = write_synthetic_store(tmp_path / "rollouts", num_episodes=5, min_steps=9,
+                                  max_steps=14, image_shape=SMALL_IMAGES, seed=2)
+    config = default.get_config()
+    config.data.store = f"{store},{other}/"  # a trailing slash names the same store
+    config.model.image_shape = SMALL_IMAGES
+    all_train, all_val = input_pipeline.episode_splits(config)
+    config.data.top_fraction = 0.5
+    ranked_both = input_pipeline.episode_splits(config)[0]
+    config.data.top_exempt = str(other)
+    train, val = input_pipeline.episode_splits(config)
+    assert val == all_val
+    first = [e for e in all_train if e.store == str(store)]
+    rollouts = [e for e in all_train if e.store != str(store)]
+    assert rollouts and [e for e in train if e.store != str(store)] == rollouts  # all kept
+    best = input_pipeline.top_by_return(first, 0.5)
+    assert [e for e in train if e.store == str(store)] == best and len(best) < len(first)
+    assert train == [e for e in all_train if e in best or e in rollouts]  # the store order
+    assert train != ranked_both
+    config.data.top_exempt = str(tmp_path / "elsewhere")
+    with pytest.raises(input_pipeline.DataError, match="top_exempt names .*elsewhere"):
+        input_pipeline.episode_splits(config)
+
+
 def test_upweight_repeats_the_best_episodes_windows_and_keeps_the_rest(store):
     config = default.get_config()
     config.data.store = str(store)

@@ -1,7 +1,7 @@
 """The shipped lighthouse DTs (results/lighthouse/model; model_macro: the drift-macro
 DriftModel; model_e2e_macro, model_e2e_shipped and model_e2e_r1: the macro data with the
-encoder trained end to end, the last after a closed-loop round): small, finite, load; the first
-drives."""
+encoder trained end to end, the last after a closed-loop round; model_top_c1: the fast laps'
+step and a DAgger round on its own laps): small, finite, load; the first drives."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ MODEL = ROOT / "results" / "lighthouse" / "model"
 # The drift-macro DriftModel (session 13), driven with #hold=16#cooldown=6 at target 360
 MACRO_MODEL = ROOT / "results" / "lighthouse" / "model_macro"
 # Sessions 17 and 18, driven with #hold=16#cooldown=6 at target 300; session 19's round 1
-# (DriftModel_e2e_r1_expert_s0) at target 340
-E2E_MODELS = ["model_e2e_macro", "model_e2e_shipped", "model_e2e_r1"]
+# (DriftModel_e2e_r1_expert_s0) at target 340; session 21's DriftModel_top_c1_s0 at target 300
+E2E_MODELS = ["model_e2e_macro", "model_e2e_shipped", "model_e2e_r1", "model_top_c1"]
 
 
 @pytest.mark.parametrize("model", [MODEL, MACRO_MODEL,

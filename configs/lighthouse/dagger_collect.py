@@ -37,10 +37,12 @@ perturbation; "e2x" with correlated steering noise (max sigma EXPLORE_NOISE), "e
 "f2mN[_sS]" / "f2xN[_sS]" the same for that lane's FullModel, "b2mN[_sS]" / "b2xN[_sS]" for its
 behaviour-cloning control; "d2mN[_sS]" / "d2xN[_sS]" (N >= 2) for the DriftModel whose drift
 decision is labelled by the coach too (e2e_rounds.py's expert_drift variant, its round N-1);
-"t2mN[_sS]" / "t2xN[_sS]" (N >= 2) for its fast-laps model of round N-1 (drift_e2e_rN_top).
+"t2mN[_sS]" / "t2xN[_sS]" (N >= 2) for its fast-laps model of round N-1 (drift_e2e_rN_top);
+"tcmN[_sS]" / "tcxN[_sS]" for configs/lighthouse/e2e_top.py's model of round N-1 (drift_top_cN).
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
-b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000)
+b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000;
+tcm: 1_200_000; tcx: 1_300_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -103,7 +105,7 @@ def get_config(arg="planner1"):
 
 def _seeded_macro_lanes() -> dict:
     """prefix: (seed base, the learner of round n - 1 of seed s, targets, episodes, extra)."""
-    from configs.lighthouse import e2e_rounds  # it imports this module's constants
+    from configs.lighthouse import e2e_rounds, e2e_top  # they import this module's constants
 
     return {
         "dtm": (120_000, lambda n, s: dt.macro_workdir(n, s, "drift"), HOLD_TARGETS,
@@ -128,6 +130,9 @@ def _seeded_macro_lanes() -> dict:
                 E2E_EPISODES, {}),
         "t2x": (1_100_000, lambda n, s: e2e_rounds.top_workdir(s, n), E2E_TARGETS,
                 E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE)),
+        "tcm": (1_200_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES, {}),
+        "tcx": (1_300_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES,
+                dict(steer_noise=EXPLORE_NOISE)),
     }
 
 

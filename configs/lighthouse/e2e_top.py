@@ -1,0 +1,146 @@
+"""The fast laps' step, then DAgger on its own laps with the fast laps kept: rounds of the
+end-to-end DriftModel that learn where the fast line sticks without losing it.
+
+    python -m jaxkart.experiment configs/lighthouse/e2e_top.py
+
+Session 20 (docs/closed_loop.md): round 1's DriftModel trained 500 more steps on the best
+quarter of its data by return (e2e_rounds.py's drift_e2e_r1_top) laps 585.5-587.5 in three
+seeds, the fastest DTs here, but two seeds of three lose a lap at 413-414 m, just after the
+drifts the fast laps taught them. Its own round (e2e_rounds.py's t2m/t2x, the best quarter of
+everything again) did not help: a rollout that sticks there has a low return, so the best
+quarter drops exactly the laps that show the way back.
+
+Here, for a training seed S:
+- round 0, drift_top_c0[_sS]: the round-1 DriftModel (seed 0: the committed
+  results/lighthouse/model_e2e_r1, so this runs from nothing in its collections and trainings;
+  seeds 1-2: e2e_rounds.py's drift_e2e_r1_expert_sS, whose stages come first) trained
+  TOP_STEPS more on the best TOP_FRACTION by return of the macro coach's 300 laps;
+- round N, drift_top_cN[_sS]: round N-1 drives 60 laps with the drift macro (dagger_collect.py:
+  tcmN[_sS] noiseless, tcxN[_sS] with steering noise; the coach labels every step), and
+  training continues TOP_STEPS from it on the coach's best quarter plus every rollout of rounds
+  1..N (data.top_exempt: the rollouts are all kept, however slow), the coach's steer as the
+  steer target wherever the DT drove (the recipe's data.action_labels=expert_steer), the rest
+  as executed, with their true returns-to-go.
+- beside round N <= AW_ROUNDS, drift_top_cN_aw[_sS]: the same start and rollouts, every coach
+  lap kept, each step's loss weighted by its advantage over the next 80 m instead.
+Then a screen on race seeds 9000+ (10 runs) of every round at TARGETS beside the two drift
+coaches, and each round's row on the protocol (20 runs, seeds 1234+, the closed-loop lane's
+evaluation directory) at PICKED.
+
+Session 21 (docs/closed_loop.md): round 1 of seed 0, DriftModel_top_c1_s0, lapped the protocol
+in a median of 584.5 (mean 585.1), 20/20 without a rescue (round 0: 587.5, 19/20); it ships as
+results/lighthouse/model_top_c1.
+"""
+
+from configs.lighthouse import dt, e2e_macro, e2e_macro_shipped, e2e_rounds, paths
+from configs.lighthouse import stages as s
+
+SEEDS = (0, 1, 2)
+ROUNDS = 2
+# Rounds that train the advantage-weighted variant beside (session 21: round 1's was neither
+# faster nor steadier, 587 with 19/20 against 584.5 with 20/20); later rounds go on without it.
+AW_ROUNDS = 1
+TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
+TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
+COMMITTED_R1 = "results/lighthouse/model_e2e_r1"  # DriftModel_e2e_r1_expert_s0 (589, 20/20)
+TARGETS = (300, 340)
+PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED)
+ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
+LANES = ("tcm", "tcx")  # the rollouts: without and with steering noise
+COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
+
+
+def _suffix(seed: int) -> str:
+    return f"_s{seed}" if seed else ""
+
+
+def workdir(n: int, seed: int = 0) -> str:
+    """Round n's model of a training seed (round 0: the fast laps' step alone)."""
+    return f"{paths.CLOSED}/drift_top_c{n}{_suffix(seed)}"
+
+
+def start(seed: int) -> str:
+    """Whom round 0 starts from: the lane's round-1 DriftModel of that seed."""
+    return COMMITTED_R1 if seed == 0 else e2e_rounds.learner(1, seed)
+
+
+def rollouts(n: int, seed: int = 0) -> list[str]:
+    """The stores of rounds 1..n's rollouts of a training seed."""
+    return [f"{paths.DAGGER_DATA}/{lane}_r{r}{_suffix(seed)}"
+            for r in range(1, n + 1) for lane in LANES]
+
+
+def train(n: int, seed: int = 0) -> dict:
+    base = e2e_rounds.train(1, seed, e2e_rounds.LANE)  # the lane's recipe, labels and seeds
+    keep = [a for a in base["args"] if not a.startswith(
+        ("--config.init_from=", "--config.data.store=", "--config.train.steps="))]
+    mine = rollouts(n, seed)
+    extra = [f"--config.data.top_exempt={','.join(mine)}"] if mine else []
+    return dict(base, name=workdir(n, seed).rsplit("/", 1)[-1], workdir=workdir(n, seed),
+                args=[*keep, f"--config.data.store={','.join([*COACH_STORES, *mine])}",
+                      f"--config.init_from={workdir(n - 1, seed) if n else start(seed)}",
+                      f"--config.data.top_fraction={TOP_FRACTION}", *extra,
+                      f"--config.train.steps={TOP_STEPS}"])
+
+
+def train_aw(n: int, seed: int = 0) -> dict:
+    """Round n with the best pieces of every lap weighted instead of the best laps kept: the
+    same start and data, every coach lap and rollout, each step's loss weighted by how much
+    sooner than the data's median at that place it covered the next ADVANTAGE[0] metres
+    (data.advantage_horizon, session 9's segment-level self-imitation, temperature ADVANTAGE[1])."""
+    base = train(n, seed)
+    horizon, beta = ADVANTAGE
+    return dict(base, name=aw_workdir(n, seed).rsplit("/", 1)[-1], workdir=aw_workdir(n, seed),
+                args=[*(a for a in base["args"]
+                        if not a.startswith(("--config.data.top_fraction=",
+                                             "--config.data.top_exempt="))),
+                      f"--config.data.advantage_horizon={horizon:g}",
+                      f"--config.data.advantage_beta={beta:g}"])
+
+
+def aw_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_aw{_suffix(seed)}"
+
+
+def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
+        aw: bool = False):
+    """Round n's controllers at `targets`, with the drift macro (aw: its advantage-weighted
+    variant's)."""
+    hold, cooldown = dt.MACRO
+    r = aw_workdir(n, seed) if aw else workdir(n, seed)
+    return [f"{name.format(n=n, seed=seed, t=t)}=dt:{r}#target={t}"
+            f"#hold={hold}#cooldown={cooldown}" for t in targets]
+
+
+def _rows(seed: int, targets, name: str) -> list[str]:
+    """Every round's controllers of a seed: round 0, then each round's two variants."""
+    out = row(0, seed, targets[:1], name)
+    for n in range(1, ROUNDS + 1):
+        out += row(n, seed, targets, name)
+        if n <= AW_ROUNDS:
+            out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw=True)
+    return out
+
+
+def _round1_lane(seed: int) -> list[dict]:
+    """e2e_rounds.py's stages that make seed S's round-1 DriftModel (round 0 and its rollouts)."""
+    return [e2e_macro.train(seed, e2e_macro_shipped.workdir_base("drift"), e2e_macro_shipped.INIT),
+            *e2e_rounds._collections(("e2m", "e2x"), 1, seed),
+            e2e_rounds.train(1, seed, e2e_rounds.LANE)]
+
+
+def stages():
+    out = e2e_macro.collections()
+    for seed in SEEDS:
+        if seed:
+            out += _round1_lane(seed)
+        out.append(train(0, seed))
+        for n in range(1, ROUNDS + 1):
+            out += e2e_rounds._collections(LANES, n, seed)
+            out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS else [])
+        if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
+            out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
+                                          "runs/screen/top_c"))
+        out.append(s.evaluation(f"eval_top_c{_suffix(seed)}",
+                                ["coach_macro", *_rows(seed, (PICKED,), "DriftModel_top_c{n}_s{seed}")]))
+    return out
