@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -368,8 +369,9 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
     names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
     assert len(names) == len(by_name) and names[:2] == ["collect_hold_macro",
                                                         "collect_hold_macro_start"]
-    committed = ROOT / e2e_top.COMMITTED_R1 / "model.json"
-    assert '"DriftModel_e2e_r1_expert_s0"' in committed.read_text()  # the start is in the repo
+    for seed, model in e2e_top.COMMITTED_R1.items():  # the starts in the repository
+        info = json.loads((ROOT / model / "model.json").read_text())
+        assert info["name"] == f"DriftModel_e2e_r1_expert_s{seed}", model
 
     def arg(stage, field):
         [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
@@ -388,8 +390,10 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
         assert arg(first, "data.store") == ",".join(e2e_top.COACH_STORES)
         assert arg(first, "data.top_fraction") == str(e2e_top.TOP_FRACTION)
         assert not any("top_exempt" in a for a in first["args"])
-        if seed:  # its round-1 DriftModel is trained first, by e2e_rounds' recipe
-            round1 = by_name[f"drift_e2e_r1_expert{tail}"]
+        round1 = by_name.get(f"drift_e2e_r1_expert{tail}")
+        if seed in e2e_top.COMMITTED_R1:
+            assert round1 is None  # not trained again
+        else:  # its round-1 DriftModel is trained first, by e2e_rounds' recipe
             assert round1["workdir"] == e2e_top.start(seed)
             assert names.index(round1["name"]) < names.index(first["name"])
         for n in range(1, e2e_top.ROUNDS + 1):

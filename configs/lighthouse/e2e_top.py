@@ -11,9 +11,10 @@ everything again) did not help: a rollout that sticks there has a low return, so
 quarter drops exactly the laps that show the way back.
 
 Here, for a training seed S:
-- round 0, drift_top_c0[_sS]: the round-1 DriftModel (seed 0: the committed
-  results/lighthouse/model_e2e_r1, so this runs from nothing in its collections and trainings;
-  seeds 1-2: e2e_rounds.py's drift_e2e_r1_expert_sS, whose stages come first) trained
+- round 0, drift_top_c0[_sS]: the round-1 DriftModel (seeds 0 and 1: the committed
+  results/lighthouse/model_e2e_r1[_s1] (COMMITTED_R1), so they run from nothing in the
+  collections and their own trainings; seed 2: e2e_rounds.py's drift_e2e_r1_expert_s2, whose
+  stages come first) trained
   TOP_STEPS more on the best TOP_FRACTION by return of the macro coach's 300 laps;
 - round N, drift_top_cN[_sS]: round N-1 drives 60 laps with the drift macro (dagger_collect.py:
   tcmN[_sS] noiseless, tcxN[_sS] with steering noise; the coach labels every step), and
@@ -42,7 +43,10 @@ ROUNDS = 2
 AW_ROUNDS = 1
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
-COMMITTED_R1 = "results/lighthouse/model_e2e_r1"  # DriftModel_e2e_r1_expert_s0 (589, 20/20)
+# The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
+# starts from; a seed without one trains its own first (e2e_rounds.py's stages).
+COMMITTED_R1 = {0: "results/lighthouse/model_e2e_r1",  # session 19: 589, 20/20
+                1: "results/lighthouse/model_e2e_r1_s1"}  # session 21's retraining
 TARGETS = (300, 340)
 PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED)
 ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
@@ -60,8 +64,9 @@ def workdir(n: int, seed: int = 0) -> str:
 
 
 def start(seed: int) -> str:
-    """Whom round 0 starts from: the lane's round-1 DriftModel of that seed."""
-    return COMMITTED_R1 if seed == 0 else e2e_rounds.learner(1, seed)
+    """Whom round 0 starts from: the lane's round-1 DriftModel of that seed (committed, or
+    trained by the seed's own stages)."""
+    return COMMITTED_R1.get(seed) or e2e_rounds.learner(1, seed)
 
 
 def rollouts(n: int, seed: int = 0) -> list[str]:
@@ -132,7 +137,7 @@ def _round1_lane(seed: int) -> list[dict]:
 def stages():
     out = e2e_macro.collections()
     for seed in SEEDS:
-        if seed:
+        if seed not in COMMITTED_R1:
             out += _round1_lane(seed)
         out.append(train(0, seed))
         for n in range(1, ROUNDS + 1):
