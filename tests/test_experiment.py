@@ -396,7 +396,8 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
         else:  # its round-1 DriftModel is trained first, by e2e_rounds' recipe
             assert round1["workdir"] == e2e_top.start(seed)
             assert names.index(round1["name"]) < names.index(first["name"])
-        for n in range(1, e2e_top.ROUNDS + 1):
+        assert f"drift_top_c{e2e_top.ROUNDS[seed] + 1}{tail}" not in by_name
+        for n in range(1, e2e_top.ROUNDS[seed] + 1):
             train = by_name[f"drift_top_c{n}{tail}"]
             assert arg(train, "init_from") == e2e_top.workdir(n - 1, seed)
             mine = [f"data/closed_loop/{lane}_r{r}{tail}" for r in range(1, n + 1)
@@ -420,7 +421,7 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 assert config.store == f"data/closed_loop/{lane}_r{n}{tail}"
         rows = by_name[f"eval_top_c{tail}"]["args"][1].split(",")
         wanted = [f"DriftModel_top_c0_s{seed}=dt:{e2e_top.workdir(0, seed)}#target=300#"]
-        for n in range(1, e2e_top.ROUNDS + 1):
+        for n in range(1, e2e_top.ROUNDS[seed] + 1):
             wanted.append(f"DriftModel_top_c{n}_s{seed}=dt:{e2e_top.workdir(n, seed)}#target=300#")
             if n <= e2e_top.AW_ROUNDS:
                 wanted.append(f"DriftModel_top_c{n}_aw_s{seed}="
@@ -429,7 +430,7 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
     screen = by_name["screen_top_c"]["args"]
     assert screen[screen.index("--base_seed") + 1] == "9000"
-    assert all(f"dt:{e2e_top.workdir(n)}#" in screen[1] for n in range(e2e_top.ROUNDS + 1))
+    assert all(f"dt:{e2e_top.workdir(n)}#" in screen[1] for n in range(e2e_top.ROUNDS[0] + 1))
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():

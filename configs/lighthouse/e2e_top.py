@@ -37,7 +37,9 @@ from configs.lighthouse import dt, e2e_macro, e2e_macro_shipped, e2e_rounds, pat
 from configs.lighthouse import stages as s
 
 SEEDS = (0, 1, 2)
-ROUNDS = 2
+# Each seed's rounds: seed 0 ran two in session 21, and its round 2 (590, 20/20) was slower
+# than its round 1 (584.5, 20/20; 4/3/13, p = 0.049), so the other seeds stop after round 1.
+ROUNDS = {0: 2, 1: 1, 2: 1}
 # Rounds that train the advantage-weighted variant beside (session 21: round 1's was neither
 # faster nor steadier, 587 with 19/20 against 584.5 with 20/20); later rounds go on without it.
 AW_ROUNDS = 1
@@ -120,7 +122,7 @@ def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{
 def _rows(seed: int, targets, name: str) -> list[str]:
     """Every round's controllers of a seed: round 0, then each round's two variants."""
     out = row(0, seed, targets[:1], name)
-    for n in range(1, ROUNDS + 1):
+    for n in range(1, ROUNDS[seed] + 1):
         out += row(n, seed, targets, name)
         if n <= AW_ROUNDS:
             out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw=True)
@@ -140,7 +142,7 @@ def stages():
         if seed not in COMMITTED_R1:
             out += _round1_lane(seed)
         out.append(train(0, seed))
-        for n in range(1, ROUNDS + 1):
+        for n in range(1, ROUNDS[seed] + 1):
             out += e2e_rounds._collections(LANES, n, seed)
             out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS else [])
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
