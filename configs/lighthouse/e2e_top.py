@@ -56,8 +56,7 @@ LANES = ("tcm", "tcx")  # the rollouts: without and with steering noise
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
 
-def _suffix(seed: int) -> str:
-    return f"_s{seed}" if seed else ""
+_suffix = e2e_rounds._suffix  # "_sS" for seeds S > 0, "" for seed 0
 
 
 def workdir(n: int, seed: int = 0) -> str:
