@@ -362,8 +362,8 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         dagger_collect.get_config("e2m0")
 
 
-def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter():
-    from configs.lighthouse import dagger_collect, e2e_top
+def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(monkeypatch):
+    from configs.lighthouse import dagger_collect, e2e_rounds, e2e_top
 
     stages = experiment.load_stages("configs/lighthouse/e2e_top.py")
     names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
@@ -407,7 +407,7 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             assert arg(train, "data.action_labels") == "expert_steer"
             assert arg(train, "seed") == str(seed) and arg(train, "train.steps") == "500"
             aw = by_name.get(f"drift_top_c{n}_aw{tail}")  # the same round, pieces weighted
-            assert (aw is not None) == (n <= e2e_top.AW_ROUNDS)
+            assert (aw is not None) == (n <= e2e_top.AW_ROUNDS[seed])
             if aw:
                 assert aw["workdir"] == e2e_top.aw_workdir(n, seed) != train["workdir"]
                 assert [a for a in aw["args"] if "top_" not in a and "advantage" not in a] == [
@@ -423,7 +423,7 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
         wanted = [f"DriftModel_top_c0_s{seed}=dt:{e2e_top.workdir(0, seed)}#target=300#"]
         for n in range(1, e2e_top.ROUNDS[seed] + 1):
             wanted.append(f"DriftModel_top_c{n}_s{seed}=dt:{e2e_top.workdir(n, seed)}#target=300#")
-            if n <= e2e_top.AW_ROUNDS:
+            if n <= e2e_top.AW_ROUNDS[seed]:
                 wanted.append(f"DriftModel_top_c{n}_aw_s{seed}="
                               f"dt:{e2e_top.aw_workdir(n, seed)}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
@@ -431,6 +431,13 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
     screen = by_name["screen_top_c"]["args"]
     assert screen[screen.index("--base_seed") + 1] == "9000"
     assert all(f"dt:{e2e_top.workdir(n)}#" in screen[1] for n in range(e2e_top.ROUNDS[0] + 1))
+    # A seed without a committed round-1 model trains its own first, by e2e_rounds' recipe.
+    monkeypatch.setattr(e2e_top, "COMMITTED_R1", {0: e2e_top.COMMITTED_R1[0]})
+    names = [s["name"] for s in e2e_top.stages()]
+    assert e2e_top.start(2) == e2e_rounds.learner(1, 2) == f"{e2e_top.paths.CLOSED}/drift_e2e_r1_expert_s2"
+    for before in ("drift_e2e_shipped_s2", "collect_e2m_r1_s2", "collect_e2x_r1_s2",
+                   "drift_e2e_r1_expert_s2"):
+        assert names.index("drift_top_c0_s1") < names.index(before) < names.index("drift_top_c0_s2")
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():

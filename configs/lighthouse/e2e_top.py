@@ -11,10 +11,10 @@ everything again) did not help: a rollout that sticks there has a low return, so
 quarter drops exactly the laps that show the way back.
 
 Here, for a training seed S:
-- round 0, drift_top_c0[_sS]: the round-1 DriftModel (seeds 0 and 1: the committed
-  results/lighthouse/model_e2e_r1[_s1] (COMMITTED_R1), so they run from nothing in the
-  collections and their own trainings; seed 2: e2e_rounds.py's drift_e2e_r1_expert_s2, whose
-  stages come first) trained
+- round 0, drift_top_c0[_sS]: the round-1 DriftModel (the committed
+  results/lighthouse/model_e2e_r1[_sS] (COMMITTED_R1), so the lane runs from nothing in the
+  collections and its own trainings; a seed without one trains e2e_rounds.py's
+  drift_e2e_r1_expert_sS first, by the stages that come before its round 0) trained
   TOP_STEPS more on the best TOP_FRACTION by return of the macro coach's 300 laps;
 - round N, drift_top_cN[_sS]: round N-1 drives 60 laps with the drift macro (dagger_collect.py:
   tcmN[_sS] noiseless, tcxN[_sS] with steering noise; the coach labels every step), and
@@ -22,7 +22,7 @@ Here, for a training seed S:
   1..N (data.top_exempt: the rollouts are all kept, however slow), the coach's steer as the
   steer target wherever the DT drove (the recipe's data.action_labels=expert_steer), the rest
   as executed, with their true returns-to-go.
-- beside round N <= AW_ROUNDS, drift_top_cN_aw[_sS]: the same start and rollouts, every coach
+- beside round N <= AW_ROUNDS[S], drift_top_cN_aw[_sS]: the same start and rollouts, every coach
   lap kept, each step's loss weighted by its advantage over the next 80 m instead.
 Then a screen on race seeds 9000+ (10 runs) of every round at TARGETS beside the two drift
 coaches, and each round's row on the protocol (20 runs, seeds 1234+, the closed-loop lane's
@@ -30,25 +30,30 @@ evaluation directory) at PICKED.
 
 Session 21 (docs/closed_loop.md): round 1 of seed 0, DriftModel_top_c1_s0, lapped the protocol
 in a median of 584.5 (mean 585.1), 20/20 without a rescue (round 0: 587.5, 19/20); it ships as
-results/lighthouse/model_top_c1.
+results/lighthouse/model_top_c1. Session 22: seeds 1 and 2's round 1 lapped in 600 and 588,
+both 20/20 without a rescue (round 0: 611 with 19/20, 599 with 16/20), and seed 1's round 2,
+DriftModel_top_c2_s1, in 583 (mean 583.65, 20/20), shipped as results/lighthouse/model_top_c2_s1.
 """
 
 from configs.lighthouse import dt, e2e_macro, e2e_macro_shipped, e2e_rounds, paths
 from configs.lighthouse import stages as s
 
 SEEDS = (0, 1, 2)
-# Each seed's rounds: seed 0 ran two in session 21, and its round 2 (590, 20/20) was slower
-# than its round 1 (584.5, 20/20; 4/3/13, p = 0.049), so the other seeds stop after round 1.
-ROUNDS = {0: 2, 1: 1, 2: 1}
-# Rounds that train the advantage-weighted variant beside (session 21: round 1's was neither
-# faster nor steadier, 587 with 19/20 against 584.5 with 20/20); later rounds go on without it.
-AW_ROUNDS = 1
+# Each seed's rounds, as they ran: seed 0's round 2 (session 21: 590, 20/20) was slower than its
+# round 1 (584.5; 4/3/13, p = 0.049); seed 1's round 2 (session 22: 583, 20/20) was faster than
+# its round 1 (600; 19/1/0, p = 3.8e-6). Seed 2 has not run its round 2 yet (round 1: 588).
+ROUNDS = {0: 2, 1: 2, 2: 1}
+# Each seed's rounds that train the advantage-weighted variant beside: seed 0's round 1 in
+# session 21 was neither faster nor steadier (587 with 19/20 against 584.5 with 20/20), so the
+# other seeds and later rounds go on without it (13 minutes a round saved).
+AW_ROUNDS = {0: 1, 1: 0, 2: 0}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
 # starts from; a seed without one trains its own first (e2e_rounds.py's stages).
 COMMITTED_R1 = {0: "results/lighthouse/model_e2e_r1",  # session 19: 589, 20/20
-                1: "results/lighthouse/model_e2e_r1_s1"}  # session 21's retraining
+                1: "results/lighthouse/model_e2e_r1_s1",  # session 21's retraining: 591, 20/20
+                2: "results/lighthouse/model_e2e_r1_s2"}  # session 22's retraining: 589, 20/20
 TARGETS = (300, 340)
 PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED)
 ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
@@ -123,7 +128,7 @@ def _rows(seed: int, targets, name: str) -> list[str]:
     out = row(0, seed, targets[:1], name)
     for n in range(1, ROUNDS[seed] + 1):
         out += row(n, seed, targets, name)
-        if n <= AW_ROUNDS:
+        if n <= AW_ROUNDS[seed]:
             out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw=True)
     return out
 
@@ -143,7 +148,7 @@ def stages():
         out.append(train(0, seed))
         for n in range(1, ROUNDS[seed] + 1):
             out += e2e_rounds._collections(LANES, n, seed)
-            out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS else [])
+            out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS[seed] else [])
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
