@@ -41,8 +41,8 @@ from configs.lighthouse import stages as s
 SEEDS = (0, 1, 2)
 # Each seed's rounds, as they ran: seed 0's round 2 (session 21: 590, 20/20) was slower than its
 # round 1 (584.5; 4/3/13, p = 0.049); seed 1's round 2 (session 22: 583, 20/20) was faster than
-# its round 1 (600; 19/1/0, p = 3.8e-6). Seed 2 has not run its round 2 yet (round 1: 588).
-ROUNDS = {0: 2, 1: 2, 2: 1}
+# its round 1 (600; 19/1/0, p = 3.8e-6); seed 2's round 2 (589, 20/20) tied its round 1 (588; 8/4/8).
+ROUNDS = {0: 2, 1: 2, 2: 2}
 # Each seed's rounds that train the advantage-weighted variant beside: seed 0's round 1 in
 # session 21 was neither faster nor steadier (587 with 19/20 against 584.5 with 20/20), so the
 # other seeds and later rounds go on without it (13 minutes a round saved).
