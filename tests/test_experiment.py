@@ -413,6 +413,12 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 assert [a for a in aw["args"] if "top_" not in a and "advantage" not in a] == [
                     a for a in train["args"] if "top_" not in a]
                 assert arg(aw, "data.advantage_horizon") == "80"
+            tw = by_name.get(f"drift_top_c{n}_tw{tail}")  # the same round, weights on top
+            assert (tw is not None) == (n in e2e_top.TW_ROUNDS[seed])
+            if tw:
+                assert tw["workdir"] == e2e_top.tw_workdir(n, seed) != train["workdir"]
+                assert tw["args"] == [*train["args"], "--config.data.advantage_horizon=80",
+                                      "--config.data.advantage_beta=2"]
             for lane in ("tcm", "tcx"):
                 collection = f"collect_{lane}_r{n}{tail}"
                 assert names.index(collection) < names.index(train["name"])
@@ -426,6 +432,9 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             if n <= e2e_top.AW_ROUNDS[seed]:
                 wanted.append(f"DriftModel_top_c{n}_aw_s{seed}="
                               f"dt:{e2e_top.aw_workdir(n, seed)}#target=300#")
+            if n in e2e_top.TW_ROUNDS[seed]:
+                wanted.append(f"DriftModel_top_c{n}_tw_s{seed}="
+                              f"dt:{e2e_top.tw_workdir(n, seed)}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
     screen = by_name["screen_top_c"]["args"]
@@ -438,6 +447,52 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
     for before in ("drift_e2e_shipped_s2", "collect_e2m_r1_s2", "collect_e2x_r1_s2",
                    "drift_e2e_r1_expert_s2"):
         assert names.index("drift_top_c0_s1") < names.index(before) < names.index("drift_top_c0_s2")
+
+
+def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_models(monkeypatch):
+    """The FullModel and the BC control go through e2e_top.py's rounds like the DriftModel:
+    their own round-1 model first (e2e_rounds' recipe, where none is committed), their outputs
+    and return inputs in every training, their own rollouts and race seeds, their own rows."""
+    from configs.lighthouse import dagger_collect, e2e_macro, e2e_rounds, e2e_top
+
+    monkeypatch.setattr(e2e_top, "OTHER_ROUNDS", {"full": {0: 2}, "bc": {1: 1}})
+    stages = e2e_top.stages()
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    assert len(names) == len(by_name)
+    seeds = {}
+    for stage in stages:
+        if stage["run"] == "collect":
+            for spec in collect.expand_schedule(load_config(stage["config"])):
+                assert seeds.setdefault(spec.seed, stage["name"]) == stage["name"], spec.seed
+    assert not set(seeds) & set(range(1234, 1254))
+    for family, rounds in e2e_top.OTHER_ROUNDS.items():
+        for seed, last in rounds.items():
+            tail = f"_s{seed}" if seed else ""
+            start = by_name[f"{family}_e2e_r1_expert{tail}"]  # nothing committed: trained here
+            assert start["workdir"] == e2e_top.start(seed, family) == e2e_rounds.learner(1, seed, family)
+            assert f"{family}_top_c{last + 1}{tail}" not in by_name
+            lanes = e2e_top.FAMILY_LANES[family]
+            assert lanes != e2e_top.LANES
+            for n in range(last + 1):
+                train = by_name[f"{family}_top_c{n}{tail}"]
+                assert names.index(start["name"]) < names.index(train["name"])
+                assert all(a in train["args"] for a in e2e_macro.FAMILY_ARGS[family])
+                [init] = [a for a in train["args"] if a.startswith("--config.init_from=")]
+                assert init.split("=", 1)[1] == (e2e_top.workdir(n - 1, seed, family) if n
+                                                 else start["workdir"])
+                [store] = [a for a in train["args"] if a.startswith("--config.data.store=")]
+                mine = [f"data/closed_loop/{lane}_r{r}{tail}" for r in range(1, n + 1)
+                        for lane in lanes]
+                assert store.split("=", 1)[1].split(",") == [*e2e_top.COACH_STORES, *mine]
+                for lane in lanes[:n and 2]:
+                    config = dagger_collect.get_config(f"{lane}{n}{tail}")
+                    assert config.schedule[0]["learner"] == f"dt:{e2e_top.workdir(n - 1, seed, family)}"
+                    assert names.index(f"collect_{lane}_r{n}{tail}") < names.index(train["name"])
+            rows = by_name[f"eval_{family}_top_c{tail}"]["args"][1].split(",")
+            model = e2e_top.MODEL[family]
+            assert [r.split("=", 1)[0] for r in rows[4:]] == [
+                f"{model}_top_c{n}_s{seed}" for n in range(last + 1)]
+            assert all(f"dt:{e2e_top.workdir(n, seed, family)}#" in r for n, r in enumerate(rows[4:]))
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():

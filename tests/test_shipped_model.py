@@ -23,9 +23,10 @@ MACRO_MODEL = ROOT / "results" / "lighthouse" / "model_macro"
 # Sessions 17 and 18, driven with #hold=16#cooldown=6 at target 300; session 19's round 1
 # (DriftModel_e2e_r1_expert_s0) at target 340; session 21's DriftModel_top_c1_s0 at target 300
 # and its retraining of round 1's seed 1 (DriftModel_e2e_r1_expert_s1) at target 340; session 22's
-# retraining of round 1's seed 2 at target 340 and DriftModel_top_c2_s1 at target 300
+# retraining of round 1's seed 2 at target 340 and DriftModel_top_c2_s1 at target 300; session
+# 23's DriftModel_top_c3_tw_s2 at target 300
 E2E_MODELS = ["model_e2e_macro", "model_e2e_shipped", "model_e2e_r1", "model_top_c1",
-              "model_e2e_r1_s1", "model_e2e_r1_s2", "model_top_c2_s1"]
+              "model_e2e_r1_s1", "model_e2e_r1_s2", "model_top_c2_s1", "model_top_c3_tw_s2"]
 
 
 @pytest.mark.parametrize("model", [MODEL, MACRO_MODEL,

@@ -38,11 +38,14 @@ perturbation; "e2x" with correlated steering noise (max sigma EXPLORE_NOISE), "e
 behaviour-cloning control; "d2mN[_sS]" / "d2xN[_sS]" (N >= 2) for the DriftModel whose drift
 decision is labelled by the coach too (e2e_rounds.py's expert_drift variant, its round N-1);
 "t2mN[_sS]" / "t2xN[_sS]" (N >= 2) for its fast-laps model of round N-1 (drift_e2e_rN_top);
-"tcmN[_sS]" / "tcxN[_sS]" for configs/lighthouse/e2e_top.py's model of round N-1 (drift_top_cN).
+"tcmN[_sS]" / "tcxN[_sS]" for configs/lighthouse/e2e_top.py's model of round N-1 (drift_top_cN),
+"fcmN[_sS]" / "fcxN[_sS]" for its FullModel (full_top_cN), "bcmN[_sS]" / "bcxN[_sS]" for its
+behaviour-cloning control (bc_top_cN).
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
 b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000;
-tcm: 1_200_000; tcx: 1_300_000)
+tcm: 1_200_000; tcx: 1_300_000; fcm: 1_400_000; fcx: 1_500_000; bcm: 1_600_000;
+bcx: 1_700_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -133,6 +136,10 @@ def _seeded_macro_lanes() -> dict:
         "tcm": (1_200_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES, {}),
         "tcx": (1_300_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES,
                 dict(steer_noise=EXPLORE_NOISE)),
+        **{lanes[noise]: (base + 100_000 * noise, lambda n, s, f=family: e2e_top.workdir(n, s, f),
+                          E2E_TARGETS, E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE) if noise else {})
+           for family, base in (("full", 1_400_000), ("bc", 1_600_000))
+           for lanes in [e2e_top.FAMILY_LANES[family]] for noise in (0, 1)},
     }
 
 

@@ -33,6 +33,17 @@ in a median of 584.5 (mean 585.1), 20/20 without a rescue (round 0: 587.5, 19/20
 results/lighthouse/model_top_c1. Session 22: seeds 1 and 2's round 1 lapped in 600 and 588,
 both 20/20 without a rescue (round 0: 611 with 19/20, 599 with 16/20), and seed 1's round 2,
 DriftModel_top_c2_s1, in 583 (mean 583.65, 20/20), shipped as results/lighthouse/model_top_c2_s1.
+Session 23: round 3 in every seed (588, 587, 584) and beside it the advantage weights on top
+(drift_top_c3_tw: 589, 588, 580; seed 2's, DriftModel_top_c3_tw_s2, 580 with mean 583.25 and
+20/20, shipped as results/lighthouse/model_top_c3_tw_s2). Every row laps on one of two lines,
+577-582 or 588-590, and its median is the line 10 of its 20 runs take: no round or variant is
+at 583 in all three seeds.
+
+After the DriftModel's seeds, the other families of e2e_rounds.py through the same rounds
+(OTHER_ROUNDS): the FullModel (its acceleration learned too; rows FullModel_top_cN_sS, its
+rollouts fcmN/fcxN) and the behaviour-cloning control (no returns; BC_top_cN_sS, bcmN/bcxN),
+each from its own round-1 model of e2e_rounds.py's recipe (committed in OTHER_COMMITTED_R1, or
+trained first by this file: e2e_macro_shipped's round 0, its rollouts, its round 1).
 """
 
 from configs.lighthouse import dt, e2e_macro, e2e_macro_shipped, e2e_rounds, paths
@@ -42,11 +53,20 @@ SEEDS = (0, 1, 2)
 # Each seed's rounds, as they ran: seed 0's round 2 (session 21: 590, 20/20) was slower than its
 # round 1 (584.5; 4/3/13, p = 0.049); seed 1's round 2 (session 22: 583, 20/20) was faster than
 # its round 1 (600; 19/1/0, p = 3.8e-6); seed 2's round 2 (589, 20/20) tied its round 1 (588; 8/4/8).
-ROUNDS = {0: 2, 1: 2, 2: 2}
+# Session 23: a third round in every seed (588, 587, 584: seed 2's faster than its round 2,
+# 9/7/4, p = 0.27; seed 0's 14/1/5, p = 0.064; seed 1's slower, 4/4/12, p = 0.077).
+ROUNDS = {0: 3, 1: 3, 2: 3}
 # Each seed's rounds that train the advantage-weighted variant beside: seed 0's round 1 in
 # session 21 was neither faster nor steadier (587 with 19/20 against 584.5 with 20/20), so the
 # other seeds and later rounds go on without it (13 minutes a round saved).
 AW_ROUNDS = {0: 1, 1: 0, 2: 0}
+# Each seed's rounds that also train the lane's round with the advantage weights on top
+# (drift_top_cN_tw[_sS]: the same start, data, best quarter and every rollout kept, each step's
+# loss weighted as train_aw's). Session 23: in every round the DT's laps split into two lines,
+# 577-582 steps and 588-590, by whether it starts one more drift (each seed at its own place;
+# seed 2's at about 155 m, after the first corner's); the weights count most the steps followed by the faster line. Against round 3
+# without them: seed 0 589 (6/3/11), seed 1 588 (7/2/11), seed 2 580 (8/7/5, p = 0.58).
+TW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -57,39 +77,48 @@ COMMITTED_R1 = {0: "results/lighthouse/model_e2e_r1",  # session 19: 589, 20/20
 TARGETS = (300, 340)
 PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED)
 ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
-LANES = ("tcm", "tcx")  # the rollouts: without and with steering noise
+# each family's rollouts, without and with steering noise (dagger_collect.py)
+FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "bcx")}
+LANES = FAMILY_LANES["drift"]
+# The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
+OTHER_ROUNDS = {"full": {0: 1}}
+OTHER_COMMITTED_R1 = {"full": {}, "bc": {}}  # their round-1 models in the repository, by seed
+MODEL = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
 
 _suffix = e2e_rounds._suffix  # "_sS" for seeds S > 0, "" for seed 0
 
 
-def workdir(n: int, seed: int = 0) -> str:
-    """Round n's model of a training seed (round 0: the fast laps' step alone)."""
-    return f"{paths.CLOSED}/drift_top_c{n}{_suffix(seed)}"
+def workdir(n: int, seed: int = 0, family: str = "drift") -> str:
+    """Round n's model of a training seed and family (round 0: the fast laps' step alone)."""
+    return f"{paths.CLOSED}/{family}_top_c{n}{_suffix(seed)}"
 
 
-def start(seed: int) -> str:
-    """Whom round 0 starts from: the lane's round-1 DriftModel of that seed (committed, or
-    trained by the seed's own stages)."""
-    return COMMITTED_R1.get(seed) or e2e_rounds.learner(1, seed)
+def start(seed: int, family: str = "drift") -> str:
+    """Whom round 0 starts from: the lane's round-1 model of that seed and family (committed,
+    or trained by the seed's own stages)."""
+    committed = COMMITTED_R1 if family == "drift" else OTHER_COMMITTED_R1.get(family, {})
+    return committed.get(seed) or e2e_rounds.learner(1, seed, family)
 
 
-def rollouts(n: int, seed: int = 0) -> list[str]:
-    """The stores of rounds 1..n's rollouts of a training seed."""
+def rollouts(n: int, seed: int = 0, family: str = "drift") -> list[str]:
+    """The stores of rounds 1..n's rollouts of a training seed and family."""
     return [f"{paths.DAGGER_DATA}/{lane}_r{r}{_suffix(seed)}"
-            for r in range(1, n + 1) for lane in LANES]
+            for r in range(1, n + 1) for lane in FAMILY_LANES[family]]
 
 
-def train(n: int, seed: int = 0) -> dict:
-    base = e2e_rounds.train(1, seed, e2e_rounds.LANE)  # the lane's recipe, labels and seeds
+def train(n: int, seed: int = 0, family: str = "drift") -> dict:
+    # the lane's recipe, labels, seeds and the family's outputs
+    base = e2e_rounds.train(1, seed, e2e_rounds.LANE, family)
     keep = [a for a in base["args"] if not a.startswith(
         ("--config.init_from=", "--config.data.store=", "--config.train.steps="))]
-    mine = rollouts(n, seed)
+    mine = rollouts(n, seed, family)
     extra = [f"--config.data.top_exempt={','.join(mine)}"] if mine else []
-    return dict(base, name=workdir(n, seed).rsplit("/", 1)[-1], workdir=workdir(n, seed),
+    r = workdir(n, seed, family)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
                 args=[*keep, f"--config.data.store={','.join([*COACH_STORES, *mine])}",
-                      f"--config.init_from={workdir(n - 1, seed) if n else start(seed)}",
+                      f"--config.init_from={workdir(n - 1, seed, family) if n else start(seed, family)}",
                       f"--config.data.top_fraction={TOP_FRACTION}", *extra,
                       f"--config.train.steps={TOP_STEPS}"])
 
@@ -113,12 +142,25 @@ def aw_workdir(n: int, seed: int = 0) -> str:
     return f"{paths.CLOSED}/drift_top_c{n}_aw{_suffix(seed)}"
 
 
+def train_tw(n: int, seed: int = 0) -> dict:
+    """Round n as `train` trains it (the coach's best quarter, every rollout kept), each step's
+    loss weighted by its advantage over the next ADVANTAGE[0] metres on top."""
+    base, (horizon, beta) = train(n, seed), ADVANTAGE
+    return dict(base, name=tw_workdir(n, seed).rsplit("/", 1)[-1], workdir=tw_workdir(n, seed),
+                args=[*base["args"], f"--config.data.advantage_horizon={horizon:g}",
+                      f"--config.data.advantage_beta={beta:g}"])
+
+
+def tw_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_tw{_suffix(seed)}"
+
+
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
-        aw: bool = False):
-    """Round n's controllers at `targets`, with the drift macro (aw: its advantage-weighted
-    variant's)."""
+        aw: bool = False, family: str = "drift", tw: bool = False):
+    """Round n's controllers at `targets`, with the drift macro (aw, tw: its advantage-weighted
+    variants')."""
     hold, cooldown = dt.MACRO
-    r = aw_workdir(n, seed) if aw else workdir(n, seed)
+    r = aw_workdir(n, seed) if aw else tw_workdir(n, seed) if tw else workdir(n, seed, family)
     return [f"{name.format(n=n, seed=seed, t=t)}=dt:{r}#target={t}"
             f"#hold={hold}#cooldown={cooldown}" for t in targets]
 
@@ -130,14 +172,31 @@ def _rows(seed: int, targets, name: str) -> list[str]:
         out += row(n, seed, targets, name)
         if n <= AW_ROUNDS[seed]:
             out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw=True)
+        if n in TW_ROUNDS[seed]:
+            out += row(n, seed, targets, name.replace("}_", "}_tw_", 1), tw=True)
     return out
 
 
-def _round1_lane(seed: int) -> list[dict]:
-    """e2e_rounds.py's stages that make seed S's round-1 DriftModel (round 0 and its rollouts)."""
-    return [e2e_macro.train(seed, e2e_macro_shipped.workdir_base("drift"), e2e_macro_shipped.INIT),
-            *e2e_rounds._collections(("e2m", "e2x"), 1, seed),
-            e2e_rounds.train(1, seed, e2e_rounds.LANE)]
+def _round1_lane(seed: int, family: str = "drift") -> list[dict]:
+    """e2e_rounds.py's stages that make seed S's round-1 model of a family (round 0 and its
+    rollouts)."""
+    return [e2e_macro.train(seed, e2e_macro_shipped.workdir_base(family), e2e_macro_shipped.INIT,
+                            family),
+            *e2e_rounds._collections(e2e_rounds.FAMILIES[family][0], 1, seed),
+            e2e_rounds.train(1, seed, e2e_rounds.LANE, family)]
+
+
+def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
+    """A family's rounds 0..rounds of one training seed, its round-1 model first where none is
+    committed, then its protocol rows (no screen: the DriftModel's picked the target)."""
+    out = [] if seed in OTHER_COMMITTED_R1.get(family, {}) else _round1_lane(seed, family)
+    out.append(train(0, seed, family))
+    for n in range(1, rounds + 1):
+        out += e2e_rounds._collections(FAMILY_LANES[family], n, seed)
+        out.append(train(n, seed, family))
+    name = MODEL[family] + "_top_c{n}_s{seed}"
+    rows = [c for n in range(rounds + 1) for c in row(n, seed, name=name, family=family)]
+    return out + [s.evaluation(f"eval_{family}_top_c{_suffix(seed)}", ["coach_macro", *rows])]
 
 
 def stages():
@@ -149,9 +208,13 @@ def stages():
         for n in range(1, ROUNDS[seed] + 1):
             out += e2e_rounds._collections(LANES, n, seed)
             out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS[seed] else [])
+            out += [train_tw(n, seed)] if n in TW_ROUNDS[seed] else []
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
         out.append(s.evaluation(f"eval_top_c{_suffix(seed)}",
                                 ["coach_macro", *_rows(seed, (PICKED,), "DriftModel_top_c{n}_s{seed}")]))
+    for family, rounds in OTHER_ROUNDS.items():
+        for seed, n in rounds.items():
+            out += _other_lane(family, seed, n)
     return out
