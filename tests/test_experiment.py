@@ -468,8 +468,16 @@ def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_mode
     for family, rounds in e2e_top.OTHER_ROUNDS.items():
         for seed, last in rounds.items():
             tail = f"_s{seed}" if seed else ""
-            start = by_name[f"{family}_e2e_r1_expert{tail}"]  # nothing committed: trained here
-            assert start["workdir"] == e2e_top.start(seed, family) == e2e_rounds.learner(1, seed, family)
+            committed = e2e_top.OTHER_COMMITTED_R1.get(family, {}).get(seed)
+            if committed:  # a start in the repository, of that family and seed: not trained again
+                assert f"{family}_e2e_r1_expert{tail}" not in by_name
+                info = json.loads((ROOT / committed / "model.json").read_text())
+                assert info["name"] == f"{e2e_top.MODEL[family]}_e2e_r1_expert_s{seed}", committed
+                start = dict(name=names[0], workdir=committed)
+            else:  # nothing committed: its round-1 model is trained here first
+                start = by_name[f"{family}_e2e_r1_expert{tail}"]
+                assert start["workdir"] == e2e_rounds.learner(1, seed, family)
+            assert e2e_top.start(seed, family) == start["workdir"]
             assert f"{family}_top_c{last + 1}{tail}" not in by_name
             lanes = e2e_top.FAMILY_LANES[family]
             assert lanes != e2e_top.LANES

@@ -27,17 +27,21 @@ MACRO_MODEL = ROOT / "results" / "lighthouse" / "model_macro"
 # 23's DriftModel_top_c3_tw_s2 at target 300
 E2E_MODELS = ["model_e2e_macro", "model_e2e_shipped", "model_e2e_r1", "model_top_c1",
               "model_e2e_r1_s1", "model_e2e_r1_s2", "model_top_c2_s1", "model_top_c3_tw_s2"]
+# Session 23's retraining of the FullModel's round 1 (FullModel_e2e_r1_expert_s0, its
+# acceleration learned too), at target 300: where configs/lighthouse/e2e_top.py's FullModel starts
+FULL_MODELS = ["model_full_e2e_r1"]
 
 
-@pytest.mark.parametrize("model", [MODEL, MACRO_MODEL,
-                                   *(ROOT / "results" / "lighthouse" / m for m in E2E_MODELS)],
-                         ids=["model", "model_macro", *E2E_MODELS])
+@pytest.mark.parametrize("model", [MODEL, MACRO_MODEL, *(ROOT / "results" / "lighthouse" / m
+                                                            for m in E2E_MODELS + FULL_MODELS)],
+                         ids=["model", "model_macro", *E2E_MODELS, *FULL_MODELS])
 def test_shipped_model_is_parameters_only_and_loads(model):
     info = json.loads((model / "model.json").read_text())
     assert info["task"] == "dt" and export.directory_bytes(model) <= export.MAX_BYTES
     assert not (model / "checkpoints").exists()
     config, variables = checkpoints.load_for_inference(model, "best")
-    assert config.task == "dt" and tuple(config.model.predict) == ("steer", "drift")
+    outputs = ("steer", "acceleration", "drift") if model.name in FULL_MODELS else ("steer", "drift")
+    assert config.task == "dt" and tuple(config.model.predict) == outputs
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables))
 
 

@@ -82,7 +82,9 @@ FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "
 LANES = FAMILY_LANES["drift"]
 # The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
 OTHER_ROUNDS = {"full": {0: 1}}
-OTHER_COMMITTED_R1 = {"full": {}, "bc": {}}  # their round-1 models in the repository, by seed
+# Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
+# of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
+OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
 MODEL = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
