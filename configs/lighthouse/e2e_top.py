@@ -64,8 +64,9 @@ AW_ROUNDS = {0: 1, 1: 0, 2: 0}
 # (drift_top_cN_tw[_sS]: the same start, data, best quarter and every rollout kept, each step's
 # loss weighted as train_aw's). Session 23: in every round the DT's laps split into two lines,
 # 577-582 steps and 588-590, by whether it starts one more drift (each seed at its own place;
-# seed 2's at about 155 m, after the first corner's); the weights count most the steps followed by the faster line. Against round 3
-# without them: seed 0 589 (6/3/11), seed 1 588 (7/2/11), seed 2 580 (8/7/5, p = 0.58).
+# seed 2's at about 155 m, after the first corner's); the weights count most the steps followed
+# by the faster line. Against round 3 without them: seed 0 589 (6/3/11), seed 1 588 (7/2/11),
+# seed 2 580 (8/7/5, p = 0.58).
 TW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
@@ -85,7 +86,7 @@ OTHER_ROUNDS = {"full": {0: 1}}
 # Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
 # of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
 OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
-MODEL = {"drift": "DriftModel", "full": "FullModel", "bc": "BC"}
+MODEL = e2e_macro_shipped.ROW  # each family's rows' model name
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
 
@@ -158,11 +159,11 @@ def tw_workdir(n: int, seed: int = 0) -> str:
 
 
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
-        aw: bool = False, family: str = "drift", tw: bool = False):
-    """Round n's controllers at `targets`, with the drift macro (aw, tw: its advantage-weighted
-    variants')."""
+        r: str | None = None):
+    """Round n's controllers at `targets`, with the drift macro; r: the model's workdir
+    (default: the DriftModel's round n, workdir(n, seed))."""
     hold, cooldown = dt.MACRO
-    r = aw_workdir(n, seed) if aw else tw_workdir(n, seed) if tw else workdir(n, seed, family)
+    r = r or workdir(n, seed)
     return [f"{name.format(n=n, seed=seed, t=t)}=dt:{r}#target={t}"
             f"#hold={hold}#cooldown={cooldown}" for t in targets]
 
@@ -173,9 +174,9 @@ def _rows(seed: int, targets, name: str) -> list[str]:
     for n in range(1, ROUNDS[seed] + 1):
         out += row(n, seed, targets, name)
         if n <= AW_ROUNDS[seed]:
-            out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw=True)
+            out += row(n, seed, targets, name.replace("}_", "}_aw_", 1), aw_workdir(n, seed))
         if n in TW_ROUNDS[seed]:
-            out += row(n, seed, targets, name.replace("}_", "}_tw_", 1), tw=True)
+            out += row(n, seed, targets, name.replace("}_", "}_tw_", 1), tw_workdir(n, seed))
     return out
 
 
@@ -197,7 +198,8 @@ def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
         out += e2e_rounds._collections(FAMILY_LANES[family], n, seed)
         out.append(train(n, seed, family))
     name = MODEL[family] + "_top_c{n}_s{seed}"
-    rows = [c for n in range(rounds + 1) for c in row(n, seed, name=name, family=family)]
+    rows = [c for n in range(rounds + 1) for c in row(n, seed, name=name,
+                                                      r=workdir(n, seed, family))]
     return out + [s.evaluation(f"eval_{family}_top_c{_suffix(seed)}", ["coach_macro", *rows])]
 
 
