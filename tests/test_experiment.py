@@ -419,6 +419,14 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 assert tw["workdir"] == e2e_top.tw_workdir(n, seed) != train["workdir"]
                 assert tw["args"] == [*train["args"], "--config.data.advantage_horizon=80",
                                       "--config.data.advantage_beta=2"]
+            uw = by_name.get(f"drift_top_c{n}_uw{tail}")  # the same round, fast laps counted more
+            assert (uw is not None) == (n in e2e_top.UW_ROUNDS[seed])
+            if uw:
+                assert uw["workdir"] == e2e_top.uw_workdir(n, seed) != train["workdir"]
+                assert arg(train, "data.upweight") == "3"  # the recipe's, replaced
+                assert [a for a in uw["args"] if "upweight" not in a] == [
+                    a for a in train["args"] if "upweight" not in a]
+                assert (arg(uw, "data.upweight_fraction"), arg(uw, "data.upweight")) == ("0.1", "10")
             for lane in ("tcm", "tcx"):
                 collection = f"collect_{lane}_r{n}{tail}"
                 assert names.index(collection) < names.index(train["name"])
@@ -435,6 +443,9 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             if n in e2e_top.TW_ROUNDS[seed]:
                 wanted.append(f"DriftModel_top_c{n}_tw_s{seed}="
                               f"dt:{e2e_top.tw_workdir(n, seed)}#target=300#")
+            if n in e2e_top.UW_ROUNDS[seed]:
+                wanted.append(f"DriftModel_top_c{n}_uw_s{seed}="
+                              f"dt:{e2e_top.uw_workdir(n, seed)}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
     screen = by_name["screen_top_c"]["args"]
