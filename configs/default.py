@@ -52,6 +52,9 @@ def get_config(arg=None):
     config.data.upweight_fraction = 0.0  # with data.upweight > 1: the training windows of this
     config.data.upweight = 1  # best fraction of the (kept) training episodes by return appear
     # `upweight` times per epoch, the others once (a data mix that keeps every episode)
+    config.data.upweight_stores = ""  # stores of data.store (comma-separated) whose training
+    # episodes alone are ranked for data.upweight_fraction ("": all; a learner's rollouts, so
+    # that their fastest laps are counted more, not the coach's)
     config.data.action_labels = "executed"  # DT/BC targets on closed-loop episodes that hold
     # the coach's labels: "executed" (what was done), "expert" (the coach's actions, DAgger) or
     # "expert_steer" (the coach's steer, the rest as executed), "expert_steer_drift" (its steer

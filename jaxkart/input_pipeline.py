@@ -478,16 +478,23 @@ def top_by_return(episodes: Sequence[EpisodeRef], fraction: float) -> list[Episo
 
 
 def upweighted_windows(episodes: Sequence[EpisodeRef], windows: Sequence[tuple[int, int, int]],
-                       fraction: float, weight: int) -> list[tuple[int, int, int]]:
+                       fraction: float, weight: int,
+                       stores: set[str] | None = None) -> list[tuple[int, int, int]]:
     """`windows` (episode index, start, stop) with those of the best `fraction` of `episodes`
-    by return (`top_by_return`) repeated `weight` times in all; the others appear once."""
+    by return (`top_by_return`) repeated `weight` times in all; the others appear once.
+
+    stores: normalised store paths (`exempt_stores`); if given, only their episodes are ranked
+    (the best fraction of a learner's rollouts, not of the coach's laps beside them)."""
     if isinstance(weight, bool) or not isinstance(weight, int) or weight < 1:
         raise DataError(f"data.upweight must be an integer >= 1, not {weight!r}")
     if not 0.0 <= fraction <= 1.0:
         raise DataError(f"data.upweight_fraction must be in [0, 1], not {fraction!r}")
     if weight == 1 or fraction == 0.0:
         return list(windows)
-    best = {(e.store, e.name) for e in top_by_return(episodes, fraction)}
+    ranked = [e for e in episodes if stores is None or _norm(e.store) in stores]
+    if not ranked:
+        raise DataError("data.upweight_stores holds no training episode: name stores that do")
+    best = {(e.store, e.name) for e in top_by_return(ranked, fraction)}
     best_index = {i for i, e in enumerate(episodes) if (e.store, e.name) in best}
     extra = [w for w in windows if w[0] in best_index]
     return list(windows) + extra * (weight - 1)
@@ -552,14 +559,15 @@ def _norm(store: str) -> str:
     return os.path.normpath(store)
 
 
-def exempt_stores(stores: str, exempt: str) -> set[str]:
+def exempt_stores(stores: str, exempt: str, key: str = "data.top_exempt") -> set[str]:
     """data.top_exempt's stores (comma-separated, each one of data.store's), normalised: all
-    their training episodes stay whatever data.top_fraction keeps of the other stores'."""
+    their training episodes stay whatever data.top_fraction keeps of the other stores'. (Also
+    data.upweight_stores', named by `key` in the error.)"""
     names = {_norm(s) for s in parse_stores(stores)}
     out = {_norm(s) for s in parse_stores(exempt)}
     unknown = sorted(out - names)
     if unknown:
-        raise DataError(f"data.top_exempt names {unknown[0]}, which is not one of data.store's "
+        raise DataError(f"{key} names {unknown[0]}, which is not one of data.store's "
                         f"stores ({', '.join(sorted(names))}): add it to data.store or drop it")
     return out
 
@@ -610,8 +618,10 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
         val_windows = tiled_windows(val_episodes, length)
     else:
         raise DataError(f"data.window must be episode or sliding, not {config.data.window!r}")
-    train_windows = upweighted_windows(train_episodes, train_windows,
-                                       config.data.upweight_fraction, config.data.upweight)
+    only = config.data.get("upweight_stores", "")
+    train_windows = upweighted_windows(
+        train_episodes, train_windows, config.data.upweight_fraction, config.data.upweight,
+        exempt_stores(config.data.store, only, "data.upweight_stores") if only else None)
     if max_steps > config.model.max_timestep:
         raise DataError(f"an episode has {max_steps} steps, more than model.max_timestep "
                         f"{config.model.max_timestep}: raise --config.model.max_timestep")

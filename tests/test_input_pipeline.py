@@ -358,6 +358,32 @@ def test_upweight_repeats_the_best_episodes_windows_and_keeps_the_rest(store):
             input_pipeline.create_splits(bad)
 
 
+def test_upweight_stores_rank_only_their_own_episodes_for_the_upweight(store, tmp_path):
+    other = write_synthetic_store(tmp_path / "rollouts", num_episodes=6, min_steps=9,
+                                  max_steps=14, image_shape=SMALL_IMAGES, seed=3)
+    config = default.get_config()
+    config.data.store = f"{store},{other}"
+    config.model.image_shape = SMALL_IMAGES
+    config.model.context_length = 4
+    plain = input_pipeline.create_splits(config)
+    by_store = {s: [e for e in plain.train_episodes if e.store == str(s)] for s in (store, other)}
+    # the store whose best laps are the lower: ranking every episode would pick the other's
+    ranked = min(by_store, key=lambda s: max(e.episode_return for e in by_store[s]))
+    best = input_pipeline.top_by_return(by_store[ranked], 0.5)
+    overall = input_pipeline.top_by_return(plain.train_episodes, len(best) / len(
+        plain.train_episodes))
+    assert best and not set(best) & set(overall)
+    index = {i for i, e in enumerate(plain.train_episodes) if e in best}
+    config.data.upweight_fraction, config.data.upweight = 0.5, 4
+    config.data.upweight_stores = f"{ranked}/"  # a trailing slash names the same store
+    counts = collections.Counter(input_pipeline.create_splits(config).train.windows)
+    assert set(counts) == set(plain.train.windows)
+    assert all(counts[w] == (4 if w[0] in index else 1) for w in plain.train.windows)
+    config.data.upweight_stores = str(tmp_path / "elsewhere")
+    with pytest.raises(input_pipeline.DataError, match="upweight_stores names .*elsewhere"):
+        input_pipeline.create_splits(config)
+
+
 def _write_progress_episodes(store_dir, speeds_and_steps):
     """Episodes whose kart moves `speed` metres every step for `steps` steps (rewards speed - 1)."""
     for i, (speed, steps) in enumerate(speeds_and_steps):

@@ -68,13 +68,19 @@ AW_ROUNDS = {0: 1, 1: 0, 2: 0}
 # by the faster line. Against round 3 without them: seed 0 589 (6/3/11), seed 1 588 (7/2/11),
 # seed 2 580 (8/7/5, p = 0.58).
 TW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
-# Each seed's rounds that also train the lane's round with the fast laps counted more
+# Each seed's rounds that also train the lane's round with the best laps counted more
 # (drift_top_cN_uw[_sS]: the same start and data, the best UPWEIGHT[0] of the training laps by
-# return seen UPWEIGHT[1] times an epoch instead of the recipe's 3). Session 24: those laps are
-# the fast line's (577-582 steps: 11-20 % of rounds 1-3's rollouts, all of the best tenth), so
-# about half of every batch comes from them instead of a fifth.
+# return seen UPWEIGHT[1] times an epoch instead of the recipe's 3). Session 26: in seed 0's
+# round 3 that best tenth is 24 of the coach's laps (538-573 steps) and 2 rollouts, not the
+# DT's fast line; FW_ROUNDS ranks the rollouts alone.
 UW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 UPWEIGHT = (0.1, 10)
+# Each seed's rounds that also train the lane's round with its own fast laps counted more
+# (drift_top_cN_fw[_sS]: the best FAST_WEIGHT[0] of rounds 1..N's training rollouts by return,
+# data.upweight_stores, seen FAST_WEIGHT[1] times an epoch; the coach's laps once). Session 26:
+# the best tenth of seed 0's rounds 1-3 rollouts lapped in 572-582 steps, the fast line.
+FW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
+FAST_WEIGHT = (0.1, 10)
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -181,6 +187,23 @@ def uw_workdir(n: int, seed: int = 0) -> str:
     return f"{paths.CLOSED}/drift_top_c{n}_uw{_suffix(seed)}"
 
 
+def train_fw(n: int, seed: int = 0) -> dict:
+    """Round n as `train` trains it, the best FAST_WEIGHT[0] of its own training rollouts (rounds
+    1..n) by return seen FAST_WEIGHT[1] times an epoch, every other lap once."""
+    base, (fraction, times) = train(n, seed), FAST_WEIGHT
+    return dict(base, name=fw_workdir(n, seed).rsplit("/", 1)[-1], workdir=fw_workdir(n, seed),
+                args=[*(a for a in base["args"]
+                        if not a.startswith(("--config.data.upweight_fraction=",
+                                             "--config.data.upweight="))),
+                      f"--config.data.upweight_fraction={fraction:g}",
+                      f"--config.data.upweight={times:d}",
+                      f"--config.data.upweight_stores={','.join(rollouts(n, seed))}"])
+
+
+def fw_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_fw{_suffix(seed)}"
+
+
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
         r: str | None = None):
     """Round n's controllers at `targets`, with the drift macro; r: the model's workdir
@@ -202,6 +225,8 @@ def _rows(seed: int, targets, name: str) -> list[str]:
             out += row(n, seed, targets, name.replace("}_", "}_tw_", 1), tw_workdir(n, seed))
         if n in UW_ROUNDS[seed]:
             out += row(n, seed, targets, name.replace("}_", "}_uw_", 1), uw_workdir(n, seed))
+        if n in FW_ROUNDS[seed]:
+            out += row(n, seed, targets, name.replace("}_", "}_fw_", 1), fw_workdir(n, seed))
     return out
 
 
@@ -239,6 +264,7 @@ def stages():
             out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS[seed] else [])
             out += [train_tw(n, seed)] if n in TW_ROUNDS[seed] else []
             out += [train_uw(n, seed)] if n in UW_ROUNDS[seed] else []
+            out += [train_fw(n, seed)] if n in FW_ROUNDS[seed] else []
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
