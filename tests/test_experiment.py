@@ -427,14 +427,16 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 assert [a for a in uw["args"] if "upweight" not in a] == [
                     a for a in train["args"] if "upweight" not in a]
                 assert (arg(uw, "data.upweight_fraction"), arg(uw, "data.upweight")) == ("0.1", "10")
-            fw = by_name.get(f"drift_top_c{n}_fw{tail}")  # its own fast rollouts counted more
-            assert (fw is not None) == (n in e2e_top.FW_ROUNDS[seed])
-            if fw:
-                assert fw["workdir"] == e2e_top.fw_workdir(n, seed) != train["workdir"]
-                assert [a for a in fw["args"] if "upweight" not in a] == [
-                    a for a in train["args"] if "upweight" not in a]
-                assert (arg(fw, "data.upweight_fraction"), arg(fw, "data.upweight")) == ("0.1", "10")
-                assert arg(fw, "data.upweight_stores").split(",") == e2e_top.rollouts(n, seed)
+            for tag, (fraction, times) in e2e_top.FAST_WEIGHTS.items():  # its own fast laps
+                fw = by_name.get(f"drift_top_c{n}_{tag}{tail}")
+                assert (fw is not None) == (n in e2e_top.FW_ROUNDS[seed])
+                if fw:
+                    assert fw["workdir"] == e2e_top.fw_workdir(n, seed, tag) != train["workdir"]
+                    assert [a for a in fw["args"] if "upweight" not in a] == [
+                        a for a in train["args"] if "upweight" not in a]
+                    assert arg(fw, "data.upweight_fraction") == f"{fraction:g}"
+                    assert arg(fw, "data.upweight") == str(times)
+                    assert arg(fw, "data.upweight_stores").split(",") == e2e_top.rollouts(n, seed)
             for lane in ("tcm", "tcx"):
                 collection = f"collect_{lane}_r{n}{tail}"
                 assert names.index(collection) < names.index(train["name"])
@@ -454,9 +456,9 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             if n in e2e_top.UW_ROUNDS[seed]:
                 wanted.append(f"DriftModel_top_c{n}_uw_s{seed}="
                               f"dt:{e2e_top.uw_workdir(n, seed)}#target=300#")
-            if n in e2e_top.FW_ROUNDS[seed]:
-                wanted.append(f"DriftModel_top_c{n}_fw_s{seed}="
-                              f"dt:{e2e_top.fw_workdir(n, seed)}#target=300#")
+            for tag in e2e_top.FAST_WEIGHTS if n in e2e_top.FW_ROUNDS[seed] else ():
+                wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}="
+                              f"dt:{e2e_top.fw_workdir(n, seed, tag)}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
     screen = by_name["screen_top_c"]["args"]

@@ -79,8 +79,12 @@ UPWEIGHT = (0.1, 10)
 # (drift_top_cN_fw[_sS]: the best FAST_WEIGHT[0] of rounds 1..N's training rollouts by return,
 # data.upweight_stores, seen FAST_WEIGHT[1] times an epoch; the coach's laps once). Session 26:
 # the best tenth of seed 0's rounds 1-3 rollouts lapped in 572-582 steps, the fast line.
+# Each variant's tag, fraction and times. Session 26, seed 0's round 3 on the protocol (runs of
+# 583 steps or fewer / 20): fw 7 (median 588.5, mean 585.35), fw30 4 (589, 587.05), round 3
+# without them retrained beside them 1 (588.5, 590.4), uw 4 (589, 586.45); fw against that
+# round 3 11/5/4 (p = 0.12), fw30 8/3/9: no dose-response.
 FW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
-FAST_WEIGHT = (0.1, 10)
+FAST_WEIGHTS = {"fw": (0.1, 10), "fw30": (0.1, 30)}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -187,11 +191,12 @@ def uw_workdir(n: int, seed: int = 0) -> str:
     return f"{paths.CLOSED}/drift_top_c{n}_uw{_suffix(seed)}"
 
 
-def train_fw(n: int, seed: int = 0) -> dict:
-    """Round n as `train` trains it, the best FAST_WEIGHT[0] of its own training rollouts (rounds
-    1..n) by return seen FAST_WEIGHT[1] times an epoch, every other lap once."""
-    base, (fraction, times) = train(n, seed), FAST_WEIGHT
-    return dict(base, name=fw_workdir(n, seed).rsplit("/", 1)[-1], workdir=fw_workdir(n, seed),
+def train_fw(n: int, seed: int = 0, tag: str = "fw") -> dict:
+    """Round n as `train` trains it, the best FAST_WEIGHTS[tag][0] of its own training rollouts
+    (rounds 1..n) by return seen FAST_WEIGHTS[tag][1] times an epoch, every other lap once."""
+    base, (fraction, times) = train(n, seed), FAST_WEIGHTS[tag]
+    r = fw_workdir(n, seed, tag)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
                 args=[*(a for a in base["args"]
                         if not a.startswith(("--config.data.upweight_fraction=",
                                              "--config.data.upweight="))),
@@ -200,8 +205,8 @@ def train_fw(n: int, seed: int = 0) -> dict:
                       f"--config.data.upweight_stores={','.join(rollouts(n, seed))}"])
 
 
-def fw_workdir(n: int, seed: int = 0) -> str:
-    return f"{paths.CLOSED}/drift_top_c{n}_fw{_suffix(seed)}"
+def fw_workdir(n: int, seed: int = 0, tag: str = "fw") -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_{tag}{_suffix(seed)}"
 
 
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
@@ -225,8 +230,9 @@ def _rows(seed: int, targets, name: str) -> list[str]:
             out += row(n, seed, targets, name.replace("}_", "}_tw_", 1), tw_workdir(n, seed))
         if n in UW_ROUNDS[seed]:
             out += row(n, seed, targets, name.replace("}_", "}_uw_", 1), uw_workdir(n, seed))
-        if n in FW_ROUNDS[seed]:
-            out += row(n, seed, targets, name.replace("}_", "}_fw_", 1), fw_workdir(n, seed))
+        for tag in FAST_WEIGHTS if n in FW_ROUNDS[seed] else ():
+            out += row(n, seed, targets, name.replace("}_", f"}}_{tag}_", 1),
+                       fw_workdir(n, seed, tag))
     return out
 
 
@@ -264,7 +270,7 @@ def stages():
             out += [train(n, seed)] + ([train_aw(n, seed)] if n <= AW_ROUNDS[seed] else [])
             out += [train_tw(n, seed)] if n in TW_ROUNDS[seed] else []
             out += [train_uw(n, seed)] if n in UW_ROUNDS[seed] else []
-            out += [train_fw(n, seed)] if n in FW_ROUNDS[seed] else []
+            out += [train_fw(n, seed, tag) for tag in FAST_WEIGHTS] if n in FW_ROUNDS[seed] else []
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
