@@ -82,7 +82,8 @@ UPWEIGHT = (0.1, 10)
 # Each variant's tag, fraction and times. Session 26, seed 0's round 3 on the protocol (runs of
 # 583 steps or fewer / 20): fw 7 (median 588.5, mean 585.35), fw30 4 (589, 587.05), round 3
 # without them retrained beside them 1 (588.5, 590.4), uw 4 (589, 586.45); fw against that
-# round 3 11/5/4 (p = 0.12), fw30 8/3/9: no dose-response.
+# round 3 11/5/4 (p = 0.12), fw30 8/3/9: no dose-response. Seed 1's fw: 591.5, mean 612.05,
+# 6 of 20 runs rescued (its round 3 in session 23: 587, none): not a recipe.
 FW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 FAST_WEIGHTS = {"fw": (0.1, 10), "fw30": (0.1, 30)}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
