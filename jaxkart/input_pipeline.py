@@ -618,7 +618,7 @@ def sequence_splits(config, train_episodes: Sequence[EpisodeRef],
         val_windows = tiled_windows(val_episodes, length)
     else:
         raise DataError(f"data.window must be episode or sliding, not {config.data.window!r}")
-    only = config.data.get("upweight_stores", "")
+    only = config.data.upweight_stores
     train_windows = upweighted_windows(
         train_episodes, train_windows, config.data.upweight_fraction, config.data.upweight,
         exempt_stores(config.data.store, only, "data.upweight_stores") if only else None)

@@ -144,19 +144,34 @@ def train(n: int, seed: int = 0, family: str = "drift") -> dict:
                       f"--config.train.steps={TOP_STEPS}"])
 
 
+def _variant(n: int, seed: int, r: str, drop: tuple[str, ...] = (), add=()) -> dict:
+    """Round n's training (`train`) in workdir r, its flags starting with `drop` left out and
+    `add` appended."""
+    base = train(n, seed)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[*(a for a in base["args"] if not a.startswith(drop)), *add])
+
+
+def _advantage_flags() -> list[str]:
+    horizon, beta = ADVANTAGE
+    return [f"--config.data.advantage_horizon={horizon:g}", f"--config.data.advantage_beta={beta:g}"]
+
+
+_UPWEIGHT_FLAGS = ("--config.data.upweight_fraction=", "--config.data.upweight=")
+
+
+def _upweight_flags(fraction: float, times: int) -> list[str]:
+    return [f"--config.data.upweight_fraction={fraction:g}", f"--config.data.upweight={times:d}"]
+
+
 def train_aw(n: int, seed: int = 0) -> dict:
     """Round n with the best pieces of every lap weighted instead of the best laps kept: the
     same start and data, every coach lap and rollout, each step's loss weighted by how much
     sooner than the data's median at that place it covered the next ADVANTAGE[0] metres
     (data.advantage_horizon, session 9's segment-level self-imitation, temperature ADVANTAGE[1])."""
-    base = train(n, seed)
-    horizon, beta = ADVANTAGE
-    return dict(base, name=aw_workdir(n, seed).rsplit("/", 1)[-1], workdir=aw_workdir(n, seed),
-                args=[*(a for a in base["args"]
-                        if not a.startswith(("--config.data.top_fraction=",
-                                             "--config.data.top_exempt="))),
-                      f"--config.data.advantage_horizon={horizon:g}",
-                      f"--config.data.advantage_beta={beta:g}"])
+    return _variant(n, seed, aw_workdir(n, seed),
+                    ("--config.data.top_fraction=", "--config.data.top_exempt="),
+                    _advantage_flags())
 
 
 def aw_workdir(n: int, seed: int = 0) -> str:
@@ -166,10 +181,7 @@ def aw_workdir(n: int, seed: int = 0) -> str:
 def train_tw(n: int, seed: int = 0) -> dict:
     """Round n as `train` trains it (the coach's best quarter, every rollout kept), each step's
     loss weighted by its advantage over the next ADVANTAGE[0] metres on top."""
-    base, (horizon, beta) = train(n, seed), ADVANTAGE
-    return dict(base, name=tw_workdir(n, seed).rsplit("/", 1)[-1], workdir=tw_workdir(n, seed),
-                args=[*base["args"], f"--config.data.advantage_horizon={horizon:g}",
-                      f"--config.data.advantage_beta={beta:g}"])
+    return _variant(n, seed, tw_workdir(n, seed), add=_advantage_flags())
 
 
 def tw_workdir(n: int, seed: int = 0) -> str:
@@ -179,13 +191,7 @@ def tw_workdir(n: int, seed: int = 0) -> str:
 def train_uw(n: int, seed: int = 0) -> dict:
     """Round n as `train` trains it, the best UPWEIGHT[0] of its training laps by return seen
     UPWEIGHT[1] times an epoch."""
-    base, (fraction, times) = train(n, seed), UPWEIGHT
-    return dict(base, name=uw_workdir(n, seed).rsplit("/", 1)[-1], workdir=uw_workdir(n, seed),
-                args=[*(a for a in base["args"]
-                        if not a.startswith(("--config.data.upweight_fraction=",
-                                             "--config.data.upweight="))),
-                      f"--config.data.upweight_fraction={fraction:g}",
-                      f"--config.data.upweight={times:d}"])
+    return _variant(n, seed, uw_workdir(n, seed), _UPWEIGHT_FLAGS, _upweight_flags(*UPWEIGHT))
 
 
 def uw_workdir(n: int, seed: int = 0) -> str:
@@ -195,15 +201,9 @@ def uw_workdir(n: int, seed: int = 0) -> str:
 def train_fw(n: int, seed: int = 0, tag: str = "fw") -> dict:
     """Round n as `train` trains it, the best FAST_WEIGHTS[tag][0] of its own training rollouts
     (rounds 1..n) by return seen FAST_WEIGHTS[tag][1] times an epoch, every other lap once."""
-    base, (fraction, times) = train(n, seed), FAST_WEIGHTS[tag]
-    r = fw_workdir(n, seed, tag)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[*(a for a in base["args"]
-                        if not a.startswith(("--config.data.upweight_fraction=",
-                                             "--config.data.upweight="))),
-                      f"--config.data.upweight_fraction={fraction:g}",
-                      f"--config.data.upweight={times:d}",
-                      f"--config.data.upweight_stores={','.join(rollouts(n, seed))}"])
+    return _variant(n, seed, fw_workdir(n, seed, tag), _UPWEIGHT_FLAGS,
+                    [*_upweight_flags(*FAST_WEIGHTS[tag]),
+                     f"--config.data.upweight_stores={','.join(rollouts(n, seed))}"])
 
 
 def fw_workdir(n: int, seed: int = 0, tag: str = "fw") -> str:
