@@ -50,6 +50,7 @@ class EpisodeSpec:
     drift_hold_min: int = 1  # coach only: the shortest hold drawn, U{this..drift_hold}
     drift_cooldown: int = -1  # coach only: a fixed cooldown after each hold (-1: U{0..20})
     drift_sample: bool = False  # dt learner: drift with its predicted probability (seeded)
+    drift_band: float = 0.0  # with drift_sample: draw only logits within this of 0 (0: all)
     hold_steps: int = 0  # dt learner: the drift macro, each drift it starts held this long
     cooldown_steps: int = 0  # dt learner, with hold_steps: then no drift for this many steps
 
@@ -73,7 +74,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
     perturb_max_steps=15, round=1, steer_noise=0.3 and steer_scale_min=0.4 (optional
     exploration: the learner's correlated steer noise, and its steer scaled by U(0.4, 1) per
     episode; drift_sample=True: a DT drifts with its predicted probability, the Online DT's
-    stochastic rollouts; hold_steps=H, cooldown_steps=C: a DT's drift macro, each drift it
+    stochastic rollouts, and drift_band=B draws only the decisions whose logit is within B of
+    0, the others taken as the DT would; hold_steps=H, cooldown_steps=C: a DT's drift macro, each drift it
     starts held H steps then none for C, controllers.DriftHold), episodes=N). Every step of a
     learner episode stores the coach's action as a label ("expert_actions") and whether the
     coach acted ("expert_acted").
@@ -106,11 +108,16 @@ def expand_schedule(config) -> list[EpisodeSpec]:
                          steer_noise=float(group.get("steer_noise", 0.0)),
                          steer_scale_min=float(group.get("steer_scale_min", 1.0)),
                          drift_sample=bool(group.get("drift_sample", False)),
+                         drift_band=float(group.get("drift_band", 0.0)),
                          hold_steps=int(group.get("hold_steps", 0)),
                          cooldown_steps=int(group.get("cooldown_steps", 0)))
             if (extra["drift_sample"] or extra["hold_steps"]) and kind != "dt":
                 raise ValueError(f"drift_sample and hold_steps apply to dt: learners, not "
                                  f"{learner!r}")
+            if extra["drift_band"] < 0 or (extra["drift_band"] and not extra["drift_sample"]):
+                raise ValueError(f"drift_band must be >= 0 and needs drift_sample=True, not "
+                                 f"{extra['drift_band']} (drift_sample="
+                                 f"{extra['drift_sample']})")
             if extra["hold_steps"] < 0 or extra["cooldown_steps"] < 0 or (
                     extra["cooldown_steps"] and not extra["hold_steps"]):
                 raise ValueError(f"hold_steps and cooldown_steps must be >= 0, and a cooldown "
@@ -166,7 +173,8 @@ def expand_schedule(config) -> list[EpisodeSpec]:
 _SPEC_DEFAULTS = {f: EpisodeSpec.__dataclass_fields__[f].default
                   for f in ("learner", "beta", "target_return", "perturb_max_steps", "round",
                             "steer_noise", "steer_scale_min", "drift_hold", "drift_hold_min",
-                            "drift_cooldown", "drift_sample", "hold_steps", "cooldown_steps")}
+                            "drift_cooldown", "drift_sample", "drift_band", "hold_steps",
+                            "cooldown_steps")}
 
 
 def spec_record(spec: EpisodeSpec) -> dict:
@@ -218,18 +226,20 @@ def make_actor(spec: EpisodeSpec, difficulty: int):
                                  drift_cooldown=(None if spec.drift_cooldown < 0
                                                  else spec.drift_cooldown))
     coach = actors.CoachActor(drift=spec.drift, noise_level=spec.noise_level)
-    learner = _learner(spec.learner, spec.drift_sample, (spec.hold_steps, spec.cooldown_steps))
+    learner = _learner(spec.learner, spec.drift_sample, (spec.hold_steps, spec.cooldown_steps),
+                       spec.drift_band)
     if spec.steer_noise > 0 or spec.steer_scale_min < 1:
         learner = actors.ExplorationActor(learner, spec.steer_noise,
                                           min_scale=spec.steer_scale_min)
     return actors.MixtureActor(coach, learner, beta=spec.beta)
 
 
-def _learner(learner: str, drift_sample: bool = False, hold: tuple[int, int] = (0, 0)):
+def _learner(learner: str, drift_sample: bool = False, hold: tuple[int, int] = (0, 0),
+             drift_band: float = 0.0):
     """The actor of "dt:<workdir>" or "planner:<workdir>", loaded once per worker process
-    (hold: a DT's drift macro, (0, 0): none)."""
+    (hold: a DT's drift macro, (0, 0): none; drift_band: policy.make_policy_fn's)."""
     cache = _WORKER.setdefault("learners", {})
-    key = (learner, drift_sample, tuple(hold))
+    key = (learner, drift_sample, tuple(hold), float(drift_band))
     if key not in cache:
         from jaxkart import actors, checkpoints, workers
 
@@ -246,10 +256,12 @@ def _learner(learner: str, drift_sample: bool = False, hold: tuple[int, int] = (
 
             pol = policy.make_policy_fn(config, variables, target_return=0.0,
                                         max_steps=int(_WORKER["settings"]["max_steps"]),
-                                        drift_sample=drift_sample)
+                                        drift_sample=drift_sample, drift_band=drift_band)
             described = {"workdir": workdir, "step": step}
             if drift_sample:
                 described["drift_sample"] = True
+            if drift_band:
+                described["drift_band"] = float(drift_band)
             cache[key] = actors.PolicyActor(pol, described, hold=hold if hold[0] else None)
         else:
             from jaxkart import planner

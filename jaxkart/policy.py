@@ -152,9 +152,13 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
 
 
 def _init_context(pol, config, variables, target_return, max_steps, drift_threshold,
-                  drift_sample: bool = False) -> None:
+                  drift_sample: bool = False, drift_band: float = 0.0) -> None:
     """What Policy and NaivePolicy share: model config, variables, target, max_steps, window,
-    the drift threshold and whether drift is sampled."""
+    the drift threshold, whether drift is sampled, and the band a sampled draw stays in."""
+    if float(drift_band) < 0 or (float(drift_band) and not drift_sample):
+        raise ValueError(f"drift_band must be >= 0, and applies with drift_sample only, not "
+                         f"{drift_band} (drift_sample={drift_sample})")
+    pol.drift_band = float(drift_band)
     pol.model_config = _model_config(config)
     pol.variables = variables
     pol.target_return = float(target_return)
@@ -173,9 +177,10 @@ class Policy:
     """
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
-                 drift_threshold: float = 0.0, drift_sample: bool = False):
+                 drift_threshold: float = 0.0, drift_sample: bool = False,
+                 drift_band: float = 0.0):
         _init_context(self, config, variables, target_return, max_steps, drift_threshold,
-                      drift_sample)
+                      drift_sample, drift_band)
         k = int(self.model_config.context_length)
         self.mode = "kv_cache" if self.window is None else "window"
         if self.window is not None and self.window > 256:
@@ -243,16 +248,21 @@ def _reset_drift_rng(pol, seed: int | None) -> None:
 
 def _drift_threshold(pol) -> np.float32:
     """This step's drift threshold: the fixed one, or with drift_sample the fixed one plus the
-    logit of u ~ U(0, 1) (drift with probability sigmoid(logit - threshold))."""
+    logit of u ~ U(0, 1) (drift with probability sigmoid(logit - threshold)). With a drift_band
+    B > 0 that draw is clipped to [-B, B]: a logit more than B above the threshold always
+    drifts, more than B below never, and only the decisions in between are drawn."""
     if not pol.drift_sample:
         return np.float32(pol.drift_threshold)
     u = float(pol.drift_rng.uniform())
-    return np.float32(pol.drift_threshold + (np.log(u) - np.log1p(-u) if u > 0 else -np.inf))
+    offset = np.log(u) - np.log1p(-u) if u > 0 else -np.inf
+    if pol.drift_band:
+        offset = float(np.clip(offset, -pol.drift_band, pol.drift_band))
+    return np.float32(pol.drift_threshold + offset)
 
 
 def make_policy_fn(config, variables, *, target_return: float,
                    max_steps: int | None = None, drift_threshold: float = 0.0,
-                   drift_sample: bool = False) -> Policy:
+                   drift_sample: bool = False, drift_band: float = 0.0) -> Policy:
     """A `Policy` for `variables` {"params", "batch_stats"} of `config` (full or model config).
 
     max_steps: the longest episode (default config.model.max_timestep); it sizes the kv cache and
@@ -261,9 +271,12 @@ def make_policy_fn(config, variables, *, target_return: float,
     drift_threshold: drift when the drift logit exceeds it (0: the trained classifier's 1/2).
     drift_sample: drift with the predicted probability instead (each step a draw from a
     generator seeded by `reset(seed=...)`, so an episode replays exactly).
+    drift_band: with drift_sample, B > 0 draws only the decisions whose logit is within B of
+    the threshold; the others are taken as without sampling (0: every decision drawn).
     """
     return Policy(config, variables, target_return=target_return, max_steps=max_steps,
-                  drift_threshold=drift_threshold, drift_sample=drift_sample)
+                  drift_threshold=drift_threshold, drift_sample=drift_sample,
+                  drift_band=drift_band)
 
 
 def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,

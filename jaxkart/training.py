@@ -296,15 +296,26 @@ def _without_encoder(variables: Mapping) -> dict:
     return {k: {n: v for n, v in tree.items() if n != "encoder"} for k, tree in variables.items()}
 
 
-def _fit_loaded(loaded: dict, model_config, source: str) -> dict:
-    """`loaded` (a checkpoint's variables) adapted to `model_config` where that keeps its
-    behaviour, before any structure check or the frozen encoder's split:
+def _fit_loaded(loaded: dict, model_config, source: str, source_model=None) -> dict:
+    """`loaded` (a checkpoint's variables, of a model configured as `source_model`) adapted to
+    `model_config` where that keeps its behaviour, before any structure check or the frozen
+    encoder's split:
     - a larger model.max_timestep: the timestep table grown, its last row repeated (the loaded
       model clipped timesteps there, so the grown one acts as it did at every timestep);
     - model.grayscale from an RGB checkpoint: the encoder's stem kernel summed over its 3 colour
-      channels (on a gray frame, R = G = B, it computes exactly what the RGB encoder did).
+      channels (on a gray frame, R = G = B, it computes exactly what the RGB encoder did);
+    - another model.rtg_scale: the return embedding's kernel times new/old scale, so every
+      return embeds as before (a finer scale then lets training move the return's weight
+      faster: Adam's step is the same size, the input it multiplies larger).
     Anything else is left for require_same_structure to report."""
     params = dict(loaded.get("params", {}))
+    old_scale = None if source_model is None else float(source_model.rtg_scale)
+    kernel = params.get("rtg_embed", {}).get("kernel")
+    if kernel is not None and old_scale and old_scale != float(model_config.rtg_scale):
+        ratio = float(model_config.rtg_scale) / old_scale
+        logging.info("init_from=%s: rtg_scale %g -> %g, the return embedding's kernel times %g",
+                     source, old_scale, float(model_config.rtg_scale), ratio)
+        params["rtg_embed"] = {**params["rtg_embed"], "kernel": jnp.asarray(kernel) * ratio}
     table = params.get("timestep_embed", {}).get("embedding")
     rows = int(model_config.max_timestep)
     if table is not None and table.shape[0] < rows:
@@ -337,9 +348,10 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
     frozen = tasks.get(config.task).frozen_encoder(config)
     encoder = None
     if config.init_from and load_init:
-        _, loaded = checkpoints.load_for_inference(config.init_from, "best")
+        source_config, loaded = checkpoints.load_for_inference(config.init_from, "best")
         loaded = {k: loaded.get(k, {}) for k in ("params", "batch_stats")}
-        loaded = _fit_loaded(loaded, config.model, config.init_from)
+        loaded = _fit_loaded(loaded, config.model, config.init_from,
+                             source_config.get("model"))
         if frozen and "encoder" in loaded["params"]:
             encoder = _encoder_variables(loaded, config.init_from)
             loaded = _without_encoder(loaded)

@@ -282,6 +282,8 @@ def test_schedule_learner_groups_and_their_record():
                        (dict(controller="learner", learner="planner:x", hold_steps=10,
                              episodes=1), "hold_steps"),
                        (dict(controller="learner", learner="dt:x", target_returns=[1],
+                             drift_band=2.0, episodes=1), "drift_band"),
+                       (dict(controller="learner", learner="dt:x", target_returns=[1],
                              cooldown_steps=3, episodes=1), "cooldown needs"),
                        (dict(controller="learner", learner="dt:x", target_returns=[1],
                              hold_steps=-2, episodes=1), "must be >= 0")):

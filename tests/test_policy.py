@@ -207,6 +207,27 @@ def test_sampled_drift_follows_the_predicted_probability_and_the_seed(kv_setup):
     assert pol.num_traces == 1  # the threshold is an input, not a constant of the trace
 
 
+def test_a_drift_band_draws_only_the_near_even_decisions(kv_setup):
+    """drift_band=B: the draw logit(u_t) clipped to [-B, B]; logits beyond B of 0 decide alone."""
+    config, variables, _ = kv_setup
+    observations = random_observations(config.model, 30, seed=7)
+    free = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40)
+    logits = run_episode(free, observations)["outputs"]["drift_logit"]
+    band = float(np.median(np.abs(logits)))  # half the decisions inside the band
+    pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40,
+                                drift_sample=True, drift_band=band)
+    pol.reset(target_return=40.0, seed=3)
+    out = run_episode(pol, observations)
+    u = np.random.default_rng([3, 0xD51F7]).uniform(size=len(observations))
+    offset = np.clip(np.log(u) - np.log1p(-u), -band, band)
+    np.testing.assert_array_equal(out["actions"][:, 2], out["outputs"]["drift_logit"] > offset)
+    far = np.abs(out["outputs"]["drift_logit"]) > band
+    assert far.any() and (~far).any()
+    np.testing.assert_array_equal(out["actions"][far, 2], out["outputs"]["drift_logit"][far] > 0)
+    with pytest.raises(ValueError, match="drift_band"):
+        policy.make_policy_fn(config, variables, target_return=40.0, drift_band=1.0)
+
+
 def test_compiles_once_across_episodes(kv_setup):
     config, variables, _ = kv_setup
     pol = policy.make_policy_fn(config, variables, target_return=40.0, max_steps=40)

@@ -415,6 +415,27 @@ def test_init_from_a_model_without_an_aim_head_starts_a_fresh_one(store, tmp_pat
         np.testing.assert_array_equal(a, b)  # the rest is the checkpoint's
 
 
+def test_init_from_with_another_rtg_scale_embeds_every_return_as_before(store, tmp_path):
+    config, variables, finer, grown = _started_from_a_saved_model(store, tmp_path, 7,
+                                                                  rtg_scale=10.0)
+    assert config.model.rtg_scale == 100.0
+    kernel = np.asarray(variables["params"]["rtg_embed"]["kernel"])
+    np.testing.assert_allclose(np.asarray(grown["params"]["rtg_embed"]["kernel"]), kernel * 0.1,
+                               rtol=1e-6)
+    # The same returns give the same outputs under either scale, and they do depend on them.
+    batch = models.dummy_batch(config.model, 2, 3)
+    batch["returns_to_go"] = jnp.asarray([[300.0, 280.0, 250.0], [120.0, 60.0, 0.0]])
+    batch["timesteps"] = jnp.asarray([[0, 1, 2], [5, 6, 7]], jnp.int32)
+    old = models.DecisionTransformer(config.model).apply(variables, batch, train=False)
+    new = models.DecisionTransformer(finer.model).apply(grown, batch, train=False)
+    for name in ("steer", "drift_logit"):
+        np.testing.assert_allclose(np.asarray(new[name]), np.asarray(old[name]), rtol=1e-4,
+                                   atol=1e-5)
+    unscaled = models.DecisionTransformer(finer.model).apply(variables, batch, train=False)
+    assert not np.allclose(np.asarray(unscaled["drift_logit"]), np.asarray(old["drift_logit"]),
+                           atol=1e-5)
+
+
 def test_init_from_an_rgb_model_starts_a_grayscale_one_that_sees_gray_frames_alike(store,
                                                                                    tmp_path):
     config, variables, gray, grown = _started_from_a_saved_model(store, tmp_path, 5,

@@ -86,6 +86,21 @@ UPWEIGHT = (0.1, 10)
 # 6 of 20 runs rescued (its round 3 in session 23: 587, none): not a recipe.
 FW_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 FAST_WEIGHTS = {"fw": (0.1, 10), "fw30": (0.1, 30)}
+# Each seed's rounds that also train the lane's round with a finer return scale
+# (drift_top_cN_rs[_sS]: the same start and data, model.rtg_scale RTG_SCALE instead of 100, the
+# start's return embedding rescaled so it acts as before). Session 27: open loop on seed 0's
+# round-3 rollouts (tcm_r3), round 2's drift logit at the fast drift's place moved by at most
+# 0.05 for targets 20 below to 40 above the lap's own: the drift decision ignores the return.
+# Laps that take the fast line return about 10 more than those that do not (0.1 at scale 100).
+RS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
+RTG_SCALE = 10.0
+# Each seed's rounds that also train the lane's round on rollouts whose near-even drift
+# decisions were drawn (drift_top_cN_ss[_sS]: round N-1's model drives SAMPLE_LANE's 30 laps,
+# dagger_collect.py:tcsN; the rs variant's data and scale, and those laps kept beside them).
+# A deterministic DT's own laps show one action per state, so their returns cannot teach it
+# which decision pays; drawn decisions show both, each with its return.
+SAMPLE_LANE = "tcs"
+SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -210,6 +225,35 @@ def fw_workdir(n: int, seed: int = 0, tag: str = "fw") -> str:
     return f"{paths.CLOSED}/drift_top_c{n}_{tag}{_suffix(seed)}"
 
 
+def train_rs(n: int, seed: int = 0) -> dict:
+    """Round n as `train` trains it, returns embedded at the finer scale RTG_SCALE."""
+    return _variant(n, seed, rs_workdir(n, seed), add=[f"--config.model.rtg_scale={RTG_SCALE:g}"])
+
+
+def rs_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_rs{_suffix(seed)}"
+
+
+def sampled(n: int, seed: int = 0) -> str:
+    """Round n's rollouts with drawn drift decisions (by round n-1's model)."""
+    return f"{paths.DAGGER_DATA}/{SAMPLE_LANE}_r{n}{_suffix(seed)}"
+
+
+def train_ss(n: int, seed: int = 0) -> dict:
+    """train_rs's round n with round n's drawn-decision rollouts added (kept whatever their
+    return, as every rollout is)."""
+    stores = [*COACH_STORES, *rollouts(n, seed), sampled(n, seed)]
+    exempt = [*rollouts(n, seed), sampled(n, seed)]
+    return _variant(n, seed, ss_workdir(n, seed), ("--config.data.store=", "--config.data.top_exempt="),
+                    [f"--config.data.store={','.join(stores)}",
+                     f"--config.data.top_exempt={','.join(exempt)}",
+                     f"--config.model.rtg_scale={RTG_SCALE:g}"])
+
+
+def ss_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_ss{_suffix(seed)}"
+
+
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
         r: str | None = None):
     """Round n's controllers at `targets`, with the drift macro; r: the model's workdir
@@ -234,6 +278,10 @@ def _rows(seed: int, targets, name: str) -> list[str]:
         for tag in FAST_WEIGHTS if n in FW_ROUNDS[seed] else ():
             out += row(n, seed, targets, name.replace("}_", f"}}_{tag}_", 1),
                        fw_workdir(n, seed, tag))
+        if n in RS_ROUNDS[seed]:
+            out += row(n, seed, targets, name.replace("}_", "}_rs_", 1), rs_workdir(n, seed))
+        if n in SS_ROUNDS[seed]:
+            out += row(n, seed, targets, name.replace("}_", "}_ss_", 1), ss_workdir(n, seed))
     return out
 
 
@@ -272,6 +320,9 @@ def stages():
             out += [train_tw(n, seed)] if n in TW_ROUNDS[seed] else []
             out += [train_uw(n, seed)] if n in UW_ROUNDS[seed] else []
             out += [train_fw(n, seed, tag) for tag in FAST_WEIGHTS] if n in FW_ROUNDS[seed] else []
+            out += [train_rs(n, seed)] if n in RS_ROUNDS[seed] else []
+            if n in SS_ROUNDS[seed]:
+                out += e2e_rounds._collections((SAMPLE_LANE,), n, seed) + [train_ss(n, seed)]
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
