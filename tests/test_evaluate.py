@@ -155,6 +155,12 @@ def test_parse_controllers():
     assert sampled.name == "dt:full#target=300#drift_sample=1" and sampled.drift_sample
     assert sampled.describe()["drift_sample"] is True and "drift_sample" not in own.describe()
     assert not parse_controller("dt:runs/full#drift_sample=0").drift_sample
+    banded = parse_controller("dt:runs/full#drift_sample=1#drift_band=3")
+    assert banded.drift_band == 3.0 and banded.describe()["drift_band"] == 3.0
+    assert banded.name == "dt:full#drift_sample=1#drift_band=3"
+    for bad in ("dt:runs/full#drift_band=3", "dt:runs/full#drift_sample=1#drift_band=0"):
+        with pytest.raises(EvaluationError, match="drift_band=B needs"):
+            parse_controller(bad)
     # The drift macro: a hold and its cooldown, in the name and the identity.
     held = parse_controller("dt:runs/full#target=360#hold=16#cooldown=6")
     assert held.name == "dt:full#target=360#hold=16#cooldown=6"

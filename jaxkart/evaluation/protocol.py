@@ -18,10 +18,10 @@ Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaselin
 macro, controllers.DRIFT_MACRO: each drift it starts held 16 steps, then none for 6; a reference
 line for the DTs that drive with it, not the paper's), "ai" (the game's AI), any number of
 Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
-[#drift_sample=1][#drift_from_aim=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
+[#drift_sample=1[#drift_band=B]][#drift_from_aim=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
 --target_return; for a sweep, one name per target; L: it drifts when its drift logit exceeds L,
 not 0; drift_sample=1: it drifts with its predicted probability, each step a draw seeded by the
-run's seed; drift_from_aim=1, for a DT with an aim head (model.aim_head): it drifts by the coach's
+run's seed, and drift_band=B draws only the decisions whose logit is within B of 0; drift_from_aim=1, for a DT with an aim head (model.aim_head): it drifts by the coach's
 rule on the aim point it predicts, not by its drift output (drift_from_exact_aim=1: on the exact
 aim point, privileged: a diagnostic of what its own onsets cost); hold=H: each drift it starts is held
 H steps, then none for C, default 0: the drift macro of controllers.DriftHold), and
@@ -53,14 +53,15 @@ BUILTIN_CONTROLLERS = {
 }
 CONTROLLER_HELP = ("use coach, coach_drift, coach_macro, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
-                   "[#drift_threshold=L][#drift_sample=1][#drift_from_aim=1][#hold=H[#cooldown=C]] or "
+                   "[#drift_threshold=L][#drift_sample=1[#drift_band=B]][#drift_from_aim=1]"
+                   "[#hold=H[#cooldown=C]] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 # "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
 # many times the track's lap length (times the laps), for a model that drives many tracks.
-DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample", "hold",
-              "cooldown", "drift_from_aim", "drift_from_exact_aim")
+DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample", "drift_band",
+              "hold", "cooldown", "drift_from_aim", "drift_from_exact_aim")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -84,6 +85,7 @@ class ControllerSpec:
     drift_threshold: float | None = None  # dt: drift when the logit exceeds it (None: 0)
     target_per_metre: float | None = None  # dt: target_return = this * the track's laps' length
     drift_sample: bool = False  # dt: drift with its predicted probability (seeded draws)
+    drift_band: float = 0.0  # dt, with drift_sample: draw only logits within this of 0 (0: all)
     hold_steps: int = 0  # dt, coach_macro: each drift it starts held this many steps (0: none)
     cooldown_steps: int = 0  # dt, coach_macro, with hold_steps: then no drift for this many
     drift_from: str = ""  # dt: "aim" (with an aim head): drift by the coach's rule on its
@@ -124,6 +126,8 @@ class ControllerSpec:
             out["target_per_metre"] = self.target_per_metre
         if self.drift_sample:
             out["drift_sample"] = True
+        if self.drift_band:
+            out["drift_band"] = self.drift_band
         if self.hold_steps:
             out.update(hold_steps=self.hold_steps, cooldown_steps=self.cooldown_steps)
         if self.drift_from:
@@ -160,7 +164,8 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
         if number is None or not np.isfinite(number):
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
                                   f"target_per_metre=<a number>, drift_threshold=<a number>, "
-                                  f"drift_sample=1, drift_from_aim=1, drift_from_exact_aim=1, "
+                                  f"drift_sample=1, drift_band=<a number>, drift_from_aim=1, "
+                                  f"drift_from_exact_aim=1, "
                                   f"hold=<steps> or "
                                   f"cooldown=<steps>, each "
                                   f"once, e.g. "
@@ -173,6 +178,9 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
             raise EvaluationError(f"controller {text!r}: {key} is a whole number of steps "
                                   f"(hold >= 1, cooldown >= 0), not {value}")
         values[key] = number
+    if "drift_band" in values and (values["drift_band"] <= 0 or not values.get("drift_sample")):
+        raise EvaluationError(f"controller {text!r}: #drift_band=B needs B > 0 and "
+                              f"#drift_sample=1 (it bounds the sampled decisions)")
     if "cooldown" in values and "hold" not in values:
         raise EvaluationError(f"controller {text!r}: #cooldown= needs #hold=H (the steps a "
                               f"drift is held before the cooldown)")
@@ -209,6 +217,7 @@ def parse_controller(text: str) -> ControllerSpec:
     drift_threshold = options.get("drift_threshold")
     target_per_metre = options.get("target_per_metre")
     drift_sample = bool(options.get("drift_sample", 0.0))
+    drift_band = float(options.get("drift_band", 0.0))
     drift_from = ("aim" if options.get("drift_from_aim") else "") + (
         "exact_aim" if options.get("drift_from_exact_aim") else "")
     if drift_from not in ("", "aim", "exact_aim"):
@@ -236,6 +245,8 @@ def parse_controller(text: str) -> ControllerSpec:
         name += f"#drift_threshold={drift_threshold:g}"
     if drift_sample and not named:
         name += "#drift_sample=1"
+    if drift_band and not named:
+        name += f"#drift_band={drift_band:g}"
     if drift_from and not named:
         name += f"#drift_from_{drift_from}=1"
     if hold_steps and not named:
@@ -244,7 +255,8 @@ def parse_controller(text: str) -> ControllerSpec:
                           workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
                           drift_threshold=drift_threshold, target_per_metre=target_per_metre,
-                          drift_sample=drift_sample, hold_steps=hold_steps,
+                          drift_sample=drift_sample, drift_band=drift_band,
+                          hold_steps=hold_steps,
                           cooldown_steps=cooldown_steps, drift_from=drift_from)
 
 
