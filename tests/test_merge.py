@@ -112,12 +112,35 @@ def test_another_protocol_or_spec_is_refused(two):
         merge.merge([tmp_path / "a", tmp_path / "s"], tmp_path / "m")
 
 
+def test_a_rename_gives_a_row_a_new_name_in_its_place(two):
+    tmp_path, coaches, old, new = two
+    merge.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m",
+                {"Old_s0": "Older_s0", "New_s1": "Old_s0"})
+    merged = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert [r["controller"] for r in merged["table"]] == [
+        "coach", "coach_drift", "Older_s0", "Old_s0", "New_s2"]
+    _evaluation(tmp_path / "one", {**coaches, "Older_s0": [dict(r, controller="Older_s0")
+                                                          for r in old["Old_s0"]],
+                                   "Old_s0": [dict(r, controller="Old_s0") for r in new["New_s1"]],
+                                   **{"New_s2": new["New_s2"]}})
+    one = json.loads((tmp_path / "one" / "summary.json").read_text())
+    for key in ("table", "paired", "unperturbed", "controllers"):
+        assert merged[key] == one[key], key
+    assert "Renamed: Old_s0 -> Older_s0, New_s1 -> Old_s0." in merged["markdown"]
+    for renames, message in (({"Nope": "X"}, "no row 'Nope'"), ({"New_s1": "Old_s0"}, "taken")):
+        with pytest.raises(EvaluationError, match=message):
+            merge.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m2", renames)
+    assert not (tmp_path / "m2").exists()
+
+
 def test_the_command_refuses_bad_input_in_one_line(two, tmp_path):
     base, *_ = two
     (base / "full").mkdir()
     (base / "full" / "keep.txt").write_text("mine")
     cases = [([str(base / "a"), str(base / "nothing"), "--out", str(base / "m")], "has no"),
-             ([str(base / "a"), str(base / "b"), "--out", str(base / "full")], "not empty")]
+             ([str(base / "a"), str(base / "b"), "--out", str(base / "full")], "not empty"),
+             ([str(base / "a"), str(base / "b"), "--out", str(base / "m"), "--rename", "X"],
+              "takes OLD=NEW")]
     for args, message in cases:
         proc = subprocess.run([sys.executable, "-m", "jaxkart.evaluation.merge", *args],
                               capture_output=True, text=True)

@@ -14,6 +14,8 @@ Anything else is refused, one line, and nothing is written. The output is the re
 `evaluate.py` writes (runs.csv, summary.json, results.md, the two plots) over the union of
 the rows, in the order the inputs give them; `summary.json` names the inputs (`merged_from`).
 The output may be one of the inputs (its rows are kept: the union holds them).
+`--rename OLD=NEW` (repeatable) gives a row of the union another name in the output, in its
+place; a name that is not there, or a new name already taken, is refused.
 """
 
 from __future__ import annotations
@@ -67,8 +69,23 @@ def read_report(path) -> tuple[dict, list[dict]]:
     return summary, rows
 
 
-def merge(inputs, out) -> dict:
-    """Checks the inputs against each other, writes the merged report to `out`; its summary."""
+def _renamed(rows_of: dict, specs: dict, targets: dict, renames: dict) -> tuple[dict, dict, dict]:
+    """The union's rows, specs and targets with the rows of `renames` (old: new) renamed."""
+    for old, new in renames.items():
+        if old not in rows_of:
+            raise EvaluationError(f"--rename {old}={new}: no row {old!r} in the inputs")
+        if new in rows_of and new not in renames or list(renames.values()).count(new) > 1:
+            raise EvaluationError(f"--rename {old}={new}: {new!r} is taken; rename that row "
+                                  f"too, or pick another name")
+    name = {k: renames.get(k, k) for k in rows_of}
+    return ({name[k]: [dict(r, controller=name[k]) for r in v] for k, v in rows_of.items()},
+            {name[k]: v for k, v in specs.items()},
+            {name.get(k, k): v for k, v in targets.items()})
+
+
+def merge(inputs, out, renames: dict | None = None) -> dict:
+    """Checks the inputs against each other, writes the merged report to `out` (the rows of
+    `renames`, old: new, under their new names); its summary."""
     if len(inputs) < 2:
         raise EvaluationError("give at least two evaluation directories to merge")
     reports = [(Path(p), *read_report(p)) for p in inputs]
@@ -106,6 +123,8 @@ def merge(inputs, out) -> dict:
                     f"{', '.join(differ[:5])}{' ...' if len(differ) > 5 else ''}): the two "
                     f"evaluations did not play alike, so their rows do not compare; evaluate "
                     f"the rows again in one directory")
+    if renames:
+        rows_of, specs, targets = _renamed(rows_of, specs, targets, renames)
     records, unperturbed = [], []
     for name, rows in rows_of.items():
         for row in rows:
@@ -119,7 +138,9 @@ def merge(inputs, out) -> dict:
     summary["merged_from"] = [str(p) for p, _, _ in reports]
     summary["markdown"] += (
         f"\nMerged from {', '.join(summary['merged_from'])} (`python -m jaxkart.evaluation.merge`):"
-        f" the rows they share ({', '.join(sorted(shared)) or 'none'}) played alike, run for run.\n")
+        f" the rows they share ({', '.join(sorted(shared)) or 'none'}) played alike, run for run.\n"
+        + (f"Renamed: {', '.join(f'{a} -> {b}' for a, b in renames.items())}.\n" if renames
+           else ""))
     fileio.write_text(Path(out) / "results.md", summary["markdown"])
     fileio.write_json(Path(out) / "summary.json", summary)
     return summary
@@ -129,14 +150,22 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("inputs", nargs="+", help="evaluation output directories")
     parser.add_argument("--out", required=True, help="where the merged report goes")
+    parser.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
+                        help="a row's name in the output (repeatable)")
     args = parser.parse_args(argv)
+    renames = {}
+    for item in args.rename:
+        old, sep, new = item.partition("=")
+        if not sep or not old or not new or old in renames:
+            sys.exit(f"merge: error: --rename takes OLD=NEW, each row once, not {item!r}")
+        renames[old] = new
     out = Path(args.out)
     if (out.exists() and any(out.iterdir())
             and out.resolve() not in {Path(p).resolve() for p in args.inputs}):
         sys.exit(f"merge: error: {out} is not empty and not one of the inputs: give a new "
                  f"directory, or one of the inputs to update it")
     try:
-        summary = merge(args.inputs, out)
+        summary = merge(args.inputs, out, renames)
     except EvaluationError as e:
         sys.exit(f"merge: error: {e}")
     print(summary["markdown"])
