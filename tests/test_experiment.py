@@ -437,6 +437,27 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                     assert arg(fw, "data.upweight_fraction") == f"{fraction:g}"
                     assert arg(fw, "data.upweight") == str(times)
                     assert arg(fw, "data.upweight_stores").split(",") == e2e_top.rollouts(n, seed)
+            rs = by_name.get(f"drift_top_c{n}_rs{tail}")  # the finer return scale
+            assert (rs is not None) == (n in e2e_top.RS_ROUNDS[seed])
+            if rs:
+                assert rs["workdir"] == e2e_top.rs_workdir(n, seed) != train["workdir"]
+                assert rs["args"] == [*train["args"], f"--config.model.rtg_scale={e2e_top.RTG_SCALE:g}"]
+            ss = by_name.get(f"drift_top_c{n}_ss{tail}")  # rs, and the drawn decisions' laps
+            assert (ss is not None) == (n in e2e_top.SS_ROUNDS[seed])
+            if ss:
+                sampled = e2e_top.sampled(n, seed)
+                assert sampled == f"data/closed_loop/tcs_r{n}{tail}"
+                assert ss["workdir"] == e2e_top.ss_workdir(n, seed) != rs["workdir"]
+                assert arg(ss, "data.store").split(",") == [*arg(train, "data.store").split(","),
+                                                            sampled]
+                assert arg(ss, "data.top_exempt").split(",") == [*e2e_top.rollouts(n, seed), sampled]
+                assert arg(ss, "model.rtg_scale") == f"{e2e_top.RTG_SCALE:g}"
+                assert arg(ss, "init_from") == arg(train, "init_from")
+                assert names.index(f"collect_tcs_r{n}{tail}") < names.index(ss["name"])
+                [group] = dagger_collect.get_config(f"tcs{n}{tail}").schedule
+                assert group["learner"] == f"dt:{e2e_top.workdir(n - 1, seed)}"
+                assert group["drift_sample"] and group["drift_band"] == dagger_collect.SAMPLE_BAND
+                assert (group["hold_steps"], group["cooldown_steps"]) == (16, 6)
             for lane in ("tcm", "tcx"):
                 collection = f"collect_{lane}_r{n}{tail}"
                 assert names.index(collection) < names.index(train["name"])
@@ -459,6 +480,10 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             for tag in e2e_top.FAST_WEIGHTS if n in e2e_top.FW_ROUNDS[seed] else ():
                 wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}="
                               f"dt:{e2e_top.fw_workdir(n, seed, tag)}#target=300#")
+            for tag, where in (("rs", e2e_top.RS_ROUNDS), ("ss", e2e_top.SS_ROUNDS)):
+                if n in where[seed]:
+                    wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}=dt:{e2e_top.paths.CLOSED}/"
+                                  f"drift_top_c{n}_{tag}{tail}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
     screen = by_name["screen_top_c"]["args"]
