@@ -362,6 +362,12 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         dagger_collect.get_config("e2m0")
 
 
+def _arg(stage, field):
+    """The value of a training stage's --config.FIELD= flag (exactly one)."""
+    [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
+    return value
+
+
 def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(monkeypatch):
     from configs.lighthouse import dagger_collect, e2e_rounds, e2e_top
 
@@ -373,10 +379,7 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
         info = json.loads((ROOT / model / "model.json").read_text())
         assert info["name"] == f"DriftModel_e2e_r1_expert_s{seed}", model
 
-    def arg(stage, field):
-        [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
-        return value
-
+    arg = _arg
     seeds = {}  # race seed -> the collection that drives it
     for stage in experiment.load_stages("configs/lighthouse/e2e_rounds.py") + stages:
         if stage["run"] == "collect" and stage["name"] not in seeds.values():
@@ -505,6 +508,8 @@ def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_mode
     from configs.lighthouse import dagger_collect, e2e_macro, e2e_rounds, e2e_top
 
     monkeypatch.setattr(e2e_top, "OTHER_ROUNDS", {"full": {0: 2}, "bc": {1: 1}})
+    monkeypatch.setattr(e2e_top, "OTHER_SS_ROUNDS", {"full": {0: (2,)}})
+    arg = _arg
     stages = e2e_top.stages()
     names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
     assert len(names) == len(by_name)
@@ -547,9 +552,25 @@ def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_mode
                     assert names.index(f"collect_{lane}_r{n}{tail}") < names.index(train["name"])
             rows = by_name[f"eval_{family}_top_c{tail}"]["args"][1].split(",")
             model = e2e_top.MODEL[family]
-            assert [r.split("=", 1)[0] for r in rows[4:]] == [
-                f"{model}_top_c{n}_s{seed}" for n in range(last + 1)]
-            assert all(f"dt:{e2e_top.workdir(n, seed, family)}#" in r for n, r in enumerate(rows[4:]))
+            drawn = e2e_top.OTHER_SS_ROUNDS.get(family, {}).get(seed, ())
+            wanted = []
+            for n in range(last + 1):
+                wanted.append((f"{model}_top_c{n}_s{seed}", e2e_top.workdir(n, seed, family)))
+                if n in drawn:  # the drawn decisions' variant, as the DriftModel's ss
+                    ss = by_name[f"{family}_top_c{n}_ss{tail}"]
+                    mine = [*e2e_top.rollouts(n, seed, family), e2e_top.sampled(n, seed, family)]
+                    assert e2e_top.sampled(n, seed, family) == f"data/closed_loop/fcs_r{n}{tail}"
+                    assert arg(ss, "data.store").split(",") == [*e2e_top.COACH_STORES, *mine]
+                    assert arg(ss, "data.top_exempt").split(",") == mine
+                    assert arg(ss, "model.rtg_scale") == f"{e2e_top.RTG_SCALE:g}"
+                    assert all(a in ss["args"] for a in e2e_macro.FAMILY_ARGS[family])
+                    [group] = dagger_collect.get_config(f"fcs{n}{tail}").schedule
+                    assert group["learner"] == f"dt:{e2e_top.workdir(n - 1, seed, family)}"
+                    assert group["drift_sample"] and group["drift_band"] > 0
+                    assert names.index(f"collect_fcs_r{n}{tail}") < names.index(ss["name"])
+                    wanted.append((f"{model}_top_c{n}_ss_s{seed}", ss["workdir"]))
+            assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in wanted]
+            assert all(f"dt:{w[1]}#" in r for w, r in zip(wanted, rows[4:], strict=True))
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():

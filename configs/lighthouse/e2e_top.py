@@ -99,8 +99,11 @@ RTG_SCALE = 10.0
 # dagger_collect.py:tcsN; the rs variant's data and scale, and those laps kept beside them).
 # A deterministic DT's own laps show one action per state, so their returns cannot teach it
 # which decision pays; drawn decisions show both, each with its return.
-SAMPLE_LANE = "tcs"
+SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs"}  # each family's drawn-decision lane
+SAMPLE_LANE = SAMPLE_LANES["drift"]
 SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
+# The other families' rounds (by seed) that train the ss variant too, with OTHER_ROUNDS.
+OTHER_SS_ROUNDS = {"full": {0: (3,)}}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -115,7 +118,9 @@ ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/light
 FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "bcx")}
 LANES = FAMILY_LANES["drift"]
 # The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
-OTHER_ROUNDS = {"full": {0: 1}}
+# The FullModel's seed 0 through round 3, and OTHER_SS_ROUNDS's drawn decisions there: the
+# DriftModel's recipe of session 27.
+OTHER_ROUNDS = {"full": {0: 3}}
 # Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
 # of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
 OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
@@ -159,10 +164,11 @@ def train(n: int, seed: int = 0, family: str = "drift") -> dict:
                       f"--config.train.steps={TOP_STEPS}"])
 
 
-def _variant(n: int, seed: int, r: str, drop: tuple[str, ...] = (), add=()) -> dict:
-    """Round n's training (`train`) in workdir r, its flags starting with `drop` left out and
-    `add` appended."""
-    base = train(n, seed)
+def _variant(n: int, seed: int, r: str, drop: tuple[str, ...] = (), add=(),
+             family: str = "drift") -> dict:
+    """Round n's training (`train`) of a family in workdir r, its flags starting with `drop`
+    left out and `add` appended."""
+    base = train(n, seed, family)
     return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
                 args=[*(a for a in base["args"] if not a.startswith(drop)), *add])
 
@@ -234,24 +240,24 @@ def rs_workdir(n: int, seed: int = 0) -> str:
     return f"{paths.CLOSED}/drift_top_c{n}_rs{_suffix(seed)}"
 
 
-def sampled(n: int, seed: int = 0) -> str:
-    """Round n's rollouts with drawn drift decisions (by round n-1's model)."""
-    return f"{paths.DAGGER_DATA}/{SAMPLE_LANE}_r{n}{_suffix(seed)}"
+def sampled(n: int, seed: int = 0, family: str = "drift") -> str:
+    """Round n's rollouts with drawn drift decisions (by the family's round n-1 model)."""
+    return f"{paths.DAGGER_DATA}/{SAMPLE_LANES[family]}_r{n}{_suffix(seed)}"
 
 
-def train_ss(n: int, seed: int = 0) -> dict:
+def train_ss(n: int, seed: int = 0, family: str = "drift") -> dict:
     """train_rs's round n with round n's drawn-decision rollouts added (kept whatever their
     return, as every rollout is)."""
-    stores = [*COACH_STORES, *rollouts(n, seed), sampled(n, seed)]
-    exempt = [*rollouts(n, seed), sampled(n, seed)]
-    return _variant(n, seed, ss_workdir(n, seed), ("--config.data.store=", "--config.data.top_exempt="),
-                    [f"--config.data.store={','.join(stores)}",
-                     f"--config.data.top_exempt={','.join(exempt)}",
-                     f"--config.model.rtg_scale={RTG_SCALE:g}"])
+    mine = [*rollouts(n, seed, family), sampled(n, seed, family)]
+    return _variant(n, seed, ss_workdir(n, seed, family),
+                    ("--config.data.store=", "--config.data.top_exempt="),
+                    [f"--config.data.store={','.join([*COACH_STORES, *mine])}",
+                     f"--config.data.top_exempt={','.join(mine)}",
+                     f"--config.model.rtg_scale={RTG_SCALE:g}"], family)
 
 
-def ss_workdir(n: int, seed: int = 0) -> str:
-    return f"{paths.CLOSED}/drift_top_c{n}_ss{_suffix(seed)}"
+def ss_workdir(n: int, seed: int = 0, family: str = "drift") -> str:
+    return f"{paths.CLOSED}/{family}_top_c{n}_ss{_suffix(seed)}"
 
 
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
@@ -299,12 +305,20 @@ def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
     committed, then its protocol rows (no screen: the DriftModel's picked the target)."""
     out = [] if seed in OTHER_COMMITTED_R1.get(family, {}) else _round1_lane(seed, family)
     out.append(train(0, seed, family))
+    drawn = OTHER_SS_ROUNDS.get(family, {}).get(seed, ())
     for n in range(1, rounds + 1):
         out += e2e_rounds._collections(FAMILY_LANES[family], n, seed)
         out.append(train(n, seed, family))
+        if n in drawn:
+            out += e2e_rounds._collections((SAMPLE_LANES[family],), n, seed)
+            out.append(train_ss(n, seed, family))
     name = MODEL[family] + "_top_c{n}_s{seed}"
-    rows = [c for n in range(rounds + 1) for c in row(n, seed, name=name,
-                                                      r=workdir(n, seed, family))]
+    rows = []
+    for n in range(rounds + 1):
+        rows += row(n, seed, name=name, r=workdir(n, seed, family))
+        if n in drawn:
+            rows += row(n, seed, name=name.replace("}_", "}_ss_", 1),
+                        r=ss_workdir(n, seed, family))
     return out + [s.evaluation(f"eval_{family}_top_c{_suffix(seed)}", ["coach_macro", *rows])]
 
 
