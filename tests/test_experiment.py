@@ -484,8 +484,10 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}="
                               f"dt:{e2e_top.fw_workdir(n, seed, tag)}#target=300#")
             for tag, where in (("rs", e2e_top.RS_ROUNDS), ("ss", e2e_top.SS_ROUNDS)):
-                if n in where[seed]:
-                    wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}=dt:{e2e_top.paths.CLOSED}/"
+                if n in where[seed]:  # FINAL_ROUND's ss: the final row
+                    label = (f"DriftModel_final_s{seed}" if tag == "ss" and n == e2e_top.FINAL_ROUND
+                             else f"DriftModel_top_c{n}_{tag}_s{seed}")
+                    wanted.append(f"{label}=dt:{e2e_top.paths.CLOSED}/"
                                   f"drift_top_c{n}_{tag}{tail}#target=300#")
         assert len(rows) == 4 + len(wanted) and all(
             r.startswith(w) for r, w in zip(rows[4:], wanted, strict=True))
@@ -620,7 +622,7 @@ def test_the_macro_recipes_train_each_family_and_seed_alike():
             assert config.data.action_labels == "executed"
             controllers = stages[f"eval_{family}_final_s{seed}"]["args"][1].split(",")
             row = controllers[-1]
-            assert row.startswith(f"{dt.FINAL_ROWS[family]}_final_s{seed}=dt:{stage['workdir']}#")
+            assert row.startswith(f"{dt.FINAL_ROWS[family]}_final14_s{seed}=dt:{stage['workdir']}#")
             assert row.endswith(f"#hold={dt.MACRO[0]}#cooldown={dt.MACRO[1]}")
             assert "coach_macro" in controllers and row in stages["eval_all"]["args"][1]
     for seed in stages_module.FINAL_SEEDS:

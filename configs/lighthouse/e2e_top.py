@@ -102,6 +102,9 @@ RTG_SCALE = 10.0
 SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs"}  # each family's drawn-decision lane
 SAMPLE_LANE = SAMPLE_LANES["drift"]
 SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
+# The round whose ss variant the issue's final rows name, <DriftModel|FullModel|BC>_final_sS
+# (session 27: the DriftModel's 580, 580 and 579, each 20/20).
+FINAL_ROUND = 3
 # The other families' rounds (by seed) that train the ss variant too, with OTHER_ROUNDS.
 OTHER_SS_ROUNDS = {"full": {0: (3,)}}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
@@ -270,8 +273,15 @@ def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{
             f"#hold={hold}#cooldown={cooldown}" for t in targets]
 
 
-def _rows(seed: int, targets, name: str) -> list[str]:
-    """Every round's controllers of a seed: round 0, then each round's two variants."""
+def ss_name(n: int, name: str, family: str = "drift") -> str:
+    """The ss variant's row name: FINAL_ROUND's is the issue's <Model>_final_s{seed}."""
+    return (MODEL[family] + "_final_s{seed}" if n == FINAL_ROUND
+            else name.replace("}_", "}_ss_", 1))
+
+
+def _rows(seed: int, targets, name: str, final: bool = False) -> list[str]:
+    """Every round's controllers of a seed: round 0, then each round's variants (final: the ss
+    variant of FINAL_ROUND under the issue's final name)."""
     out = row(0, seed, targets[:1], name)
     for n in range(1, ROUNDS[seed] + 1):
         out += row(n, seed, targets, name)
@@ -287,7 +297,8 @@ def _rows(seed: int, targets, name: str) -> list[str]:
         if n in RS_ROUNDS[seed]:
             out += row(n, seed, targets, name.replace("}_", "}_rs_", 1), rs_workdir(n, seed))
         if n in SS_ROUNDS[seed]:
-            out += row(n, seed, targets, name.replace("}_", "}_ss_", 1), ss_workdir(n, seed))
+            out += row(n, seed, targets, ss_name(n, name) if final
+                       else name.replace("}_", "}_ss_", 1), ss_workdir(n, seed))
     return out
 
 
@@ -317,8 +328,7 @@ def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
     for n in range(rounds + 1):
         rows += row(n, seed, name=name, r=workdir(n, seed, family))
         if n in drawn:
-            rows += row(n, seed, name=name.replace("}_", "}_ss_", 1),
-                        r=ss_workdir(n, seed, family))
+            rows += row(n, seed, name=ss_name(n, name, family), r=ss_workdir(n, seed, family))
     return out + [s.evaluation(f"eval_{family}_top_c{_suffix(seed)}", ["coach_macro", *rows])]
 
 
@@ -341,7 +351,8 @@ def stages():
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
         out.append(s.evaluation(f"eval_top_c{_suffix(seed)}",
-                                ["coach_macro", *_rows(seed, (PICKED,), "DriftModel_top_c{n}_s{seed}")]))
+                                ["coach_macro", *_rows(seed, (PICKED,), "DriftModel_top_c{n}_s{seed}",
+                                                       final=True)]))
     for family, rounds in OTHER_ROUNDS.items():
         for seed, n in rounds.items():
             out += _other_lane(family, seed, n)

@@ -177,10 +177,11 @@ def recipe_row(family: str, recipe: str, seed: int, name: str | None = None,
 
 
 def final_row(family: str, seed: int) -> str:
-    """The final rows the issue names, <DriftModel|FullModel|BC>_final_sS: the macro lane's
-    round 0 (dt.final_workdir), driving with the drift macro at the drift-hold target."""
+    """Session 14's final rows, <DriftModel|FullModel|BC>_final14_sS: the macro lane's round 0
+    (dt.final_workdir), driving with the drift macro at the drift-hold target. (They carried
+    the issue's _final_sS names until session 27's recipe, e2e_top.py's ss round, took them.)"""
     hold, cooldown = dt.MACRO
-    return (f"{dt.FINAL_ROWS[family]}_final_s{seed}=dt:{dt.final_workdir(family, seed)}"
+    return (f"{dt.FINAL_ROWS[family]}_final14_s{seed}=dt:{dt.final_workdir(family, seed)}"
             f"#target={HOLD_TARGET:g}#hold={hold}#cooldown={cooldown}")
 
 
