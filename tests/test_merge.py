@@ -127,7 +127,17 @@ def test_a_rename_gives_a_row_a_new_name_in_its_place(two):
     for key in ("table", "paired", "unperturbed", "controllers"):
         assert merged[key] == one[key], key
     assert "Renamed: Old_s0 -> Older_s0, New_s1 -> Old_s0." in merged["markdown"]
-    for renames, message in (({"Nope": "X"}, "no row 'Nope'"), ({"New_s1": "Old_s0"}, "taken")):
+    # Renamed before the comparison: a row played alike under another name is shared, and
+    # checked run by run; one that played differently is refused.
+    _evaluation(tmp_path / "c", {**coaches, "Alias": [dict(r, controller="Alias")
+                                                      for r in old["Old_s0"]]})
+    merged = merge.merge([tmp_path / "a", tmp_path / "c"], tmp_path / "m3", {"Alias": "Old_s0"})
+    assert [r["controller"] for r in merged["table"]] == ["coach", "coach_drift", "Old_s0"]
+    assert "the rows they share (Old_s0, coach, coach_drift)" in merged["markdown"]
+    for renames, message in (({"Nope": "X"}, "no row 'Nope'"),
+                             ({"New_s1": "Old_s0"}, "Old_s0's runs differ"),
+                             ({"New_s1": "New_s2"}, "already has a row 'New_s2'"),
+                             ({"New_s1": "X", "New_s2": "X"}, "two rows renamed to one")):
         with pytest.raises(EvaluationError, match=message):
             merge.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m2", renames)
     assert not (tmp_path / "m2").exists()

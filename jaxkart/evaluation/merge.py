@@ -14,8 +14,10 @@ Anything else is refused, one line, and nothing is written. The output is the re
 `evaluate.py` writes (runs.csv, summary.json, results.md, the two plots) over the union of
 the rows, in the order the inputs give them; `summary.json` names the inputs (`merged_from`).
 The output may be one of the inputs (its rows are kept: the union holds them).
-`--rename OLD=NEW` (repeatable) gives a row of the union another name in the output, in its
-place; a name that is not there, or a new name already taken, is refused.
+`--rename OLD=NEW` (repeatable) gives a row another name in every input before they are
+compared, so it stands in its place under the new name; if another input holds a row of that
+name, the two are checked as any shared row is. A name in no input, or a new name that its
+own input already holds, is refused.
 """
 
 from __future__ import annotations
@@ -69,18 +71,20 @@ def read_report(path) -> tuple[dict, list[dict]]:
     return summary, rows
 
 
-def _renamed(rows_of: dict, specs: dict, targets: dict, renames: dict) -> tuple[dict, dict, dict]:
-    """The union's rows, specs and targets with the rows of `renames` (old: new) renamed."""
+def _renamed(path, summary: dict, rows: list[dict], renames: dict) -> tuple[dict, list[dict]]:
+    """One input's summary and rows with the rows of `renames` (old: new) renamed, before any
+    comparison: a renamed row that another input holds under its new name is checked against
+    it as every shared row is."""
+    names = {r["controller"] for r in summary["table"]}
     for old, new in renames.items():
-        if old not in rows_of:
-            raise EvaluationError(f"--rename {old}={new}: no row {old!r} in the inputs")
-        if new in rows_of and new not in renames or list(renames.values()).count(new) > 1:
-            raise EvaluationError(f"--rename {old}={new}: {new!r} is taken; rename that row "
-                                  f"too, or pick another name")
-    name = {k: renames.get(k, k) for k in rows_of}
-    return ({name[k]: [dict(r, controller=name[k]) for r in v] for k, v in rows_of.items()},
-            {name[k]: v for k, v in specs.items()},
-            {name.get(k, k): v for k, v in targets.items()})
+        if old in names and new in names and new not in renames:
+            raise EvaluationError(f"--rename {old}={new}: {path} already has a row {new!r}; "
+                                  f"rename that row too, or pick another name")
+    name = lambda k: renames.get(k, k)  # noqa: E731
+    summary = dict(summary, table=[dict(r, controller=name(r["controller"]))
+                                   for r in summary["table"]],
+                   controllers={name(k): v for k, v in summary["controllers"].items()})
+    return summary, [dict(r, controller=name(r["controller"])) for r in rows]
 
 
 def merge(inputs, out, renames: dict | None = None) -> dict:
@@ -88,7 +92,14 @@ def merge(inputs, out, renames: dict | None = None) -> dict:
     `renames`, old: new, under their new names); its summary."""
     if len(inputs) < 2:
         raise EvaluationError("give at least two evaluation directories to merge")
-    reports = [(Path(p), *read_report(p)) for p in inputs]
+    renames = renames or {}
+    if len(set(renames.values())) < len(renames):
+        raise EvaluationError("--rename: two rows renamed to one name")
+    raw = [(Path(p), *read_report(p)) for p in inputs]
+    for old, new in renames.items():
+        if not any(old in summary["controllers"] for _, summary, _ in raw):
+            raise EvaluationError(f"--rename {old}={new}: no row {old!r} in the inputs")
+    reports = [(path, *_renamed(path, summary, rows, renames)) for path, summary, rows in raw]
     first, summary0, _ = reports[0]
     protocol, runs = summary0["protocol"], summary0["runs_per_controller"]
     specs, rows_of, source, targets, shared = {}, {}, {}, {}, set()
@@ -123,8 +134,6 @@ def merge(inputs, out, renames: dict | None = None) -> dict:
                     f"{', '.join(differ[:5])}{' ...' if len(differ) > 5 else ''}): the two "
                     f"evaluations did not play alike, so their rows do not compare; evaluate "
                     f"the rows again in one directory")
-    if renames:
-        rows_of, specs, targets = _renamed(rows_of, specs, targets, renames)
     records, unperturbed = [], []
     for name, rows in rows_of.items():
         for row in rows:
