@@ -461,6 +461,10 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
                 assert group["learner"] == f"dt:{e2e_top.workdir(n - 1, seed)}"
                 assert group["drift_sample"] and group["drift_band"] == dagger_collect.SAMPLE_BAND
                 assert (group["hold_steps"], group["cooldown_steps"]) == (16, 6)
+            ds = by_name.get(f"drift_top_c{n}_ds{tail}")  # ss at the recipe's return scale
+            assert (ds is not None) == (n in e2e_top.DS_ROUNDS[seed])
+            if ds:
+                assert ds["args"] == [a for a in ss["args"] if "rtg_scale" not in a] != ss["args"]
             for lane in ("tcm", "tcx"):
                 collection = f"collect_{lane}_r{n}{tail}"
                 assert names.index(collection) < names.index(train["name"])
@@ -483,7 +487,8 @@ def test_the_fast_laps_rounds_keep_every_rollout_beside_the_coachs_best_quarter(
             for tag in e2e_top.FAST_WEIGHTS if n in e2e_top.FW_ROUNDS[seed] else ():
                 wanted.append(f"DriftModel_top_c{n}_{tag}_s{seed}="
                               f"dt:{e2e_top.fw_workdir(n, seed, tag)}#target=300#")
-            for tag, where in (("rs", e2e_top.RS_ROUNDS), ("ss", e2e_top.SS_ROUNDS)):
+            for tag, where in (("rs", e2e_top.RS_ROUNDS), ("ss", e2e_top.SS_ROUNDS),
+                               ("ds", e2e_top.DS_ROUNDS)):
                 if n in where[seed]:  # FINAL_ROUND's ss: the final row
                     label = (f"DriftModel_final_s{seed}" if tag == "ss" and n == e2e_top.FINAL_ROUND
                              else f"DriftModel_top_c{n}_{tag}_s{seed}")

@@ -102,6 +102,9 @@ RTG_SCALE = 10.0
 SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs"}  # each family's drawn-decision lane
 SAMPLE_LANE = SAMPLE_LANES["drift"]
 SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
+# Each seed's rounds that also train ss without the finer scale (drift_top_cN_ds[_sS]: the
+# drawn laps at model.rtg_scale 100), to tell the two apart.
+DS_ROUNDS = {0: (3,), 1: (), 2: ()}
 # The round whose ss variant the issue's final rows name, <DriftModel|FullModel|BC>_final_sS
 # (session 27: the DriftModel's 580, 580 and 579, each 20/20).
 FINAL_ROUND = 3
@@ -259,6 +262,14 @@ def train_ss(n: int, seed: int = 0, family: str = "drift") -> dict:
                      f"--config.model.rtg_scale={RTG_SCALE:g}"], family)
 
 
+def train_ds(n: int, seed: int = 0) -> dict:
+    """train_ss's round n at the recipe's return scale (no model.rtg_scale flag)."""
+    base = train_ss(n, seed)
+    r = f"{paths.CLOSED}/drift_top_c{n}_ds{_suffix(seed)}"
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[a for a in base["args"] if not a.startswith("--config.model.rtg_scale=")])
+
+
 def ss_workdir(n: int, seed: int = 0, family: str = "drift") -> str:
     return f"{paths.CLOSED}/{family}_top_c{n}_ss{_suffix(seed)}"
 
@@ -299,6 +310,8 @@ def _rows(seed: int, targets, name: str, final: bool = False) -> list[str]:
         if n in SS_ROUNDS[seed]:
             out += row(n, seed, targets, ss_name(n, name) if final
                        else name.replace("}_", "}_ss_", 1), ss_workdir(n, seed))
+        if n in DS_ROUNDS[seed]:
+            out += row(n, seed, targets, name.replace("}_", "}_ds_", 1), train_ds(n, seed)["workdir"])
     return out
 
 
@@ -347,6 +360,7 @@ def stages():
             out += [train_rs(n, seed)] if n in RS_ROUNDS[seed] else []
             if n in SS_ROUNDS[seed]:
                 out += e2e_rounds._collections((SAMPLE_LANE,), n, seed) + [train_ss(n, seed)]
+            out += [train_ds(n, seed)] if n in DS_ROUNDS[seed] else []
         if seed == 0:  # round 0 at the pick only (session 20's screen: 340 lapped 9/10)
             out.append(e2e_rounds._screen("screen_top_c", _rows(0, TARGETS, "DriftModel_top_c{n}_t{t}"),
                                           "runs/screen/top_c"))
