@@ -94,14 +94,23 @@ def _row(store_dir, key, metas, by=None) -> dict:
             **({by[0]: key[3]} if by else {})}
 
 
-def drift_onsets(actions: np.ndarray, rewards: np.ndarray, width: float) -> set[int]:
-    """The WIDTH-metre stretches (their first metre) where drifts start: a step whose drift
-    flag is set and its predecessor's not; distance driven = the sum of (reward + 1), the
-    reward being progress minus one per step."""
+def distance_driven(rewards: np.ndarray) -> np.ndarray:
+    """Metres driven after each step: the sum of (reward + 1), the reward being progress minus
+    one per step."""
+    return np.cumsum(np.asarray(rewards, np.float64) + 1.0)
+
+
+def drift_starts(actions: np.ndarray) -> np.ndarray:
+    """bool [T]: the steps that start a drift (drift flag set, its predecessor's not)."""
     drift = np.asarray(actions)[:, 2] > 0.5
-    starts = np.flatnonzero(drift & ~np.r_[False, drift[:-1]])
-    distance = np.cumsum(np.asarray(rewards, np.float64) + 1.0)
-    return {int(distance[s] // width * width) for s in starts}
+    return drift & ~np.r_[False, drift[:-1]]
+
+
+def drift_onsets(actions: np.ndarray, rewards: np.ndarray, width: float) -> set[int]:
+    """The WIDTH-metre stretches (their first metre) where drifts start (`drift_starts`, by
+    `distance_driven`)."""
+    distance = distance_driven(rewards)
+    return {int(distance[s] // width * width) for s in np.flatnonzero(drift_starts(actions))}
 
 
 def onset_rows(store_dir: str, width: float, min_share: float = 0.1) -> list[dict]:

@@ -27,11 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxkart import episode_store
-
-
-def distance_driven(rewards: np.ndarray) -> np.ndarray:
-    """Metres driven after each step: the reward is progress minus one per step."""
-    return np.cumsum(np.asarray(rewards, np.float64) + 1.0)
+from jaxkart.dataset_stats import distance_driven, drift_starts
 
 
 def lap_target(meta: dict) -> float:
@@ -67,11 +63,11 @@ def lap_rows(store: Path, policy, offsets: list[float], stretch: tuple[float, fl
         episode = store / name
         meta = json.loads((episode / "meta.json").read_text())
         rewards = np.load(episode / "rewards.npy", allow_pickle=False)
-        drift = np.load(episode / "actions.npy", allow_pickle=False)[:, 2] > 0.5
+        starts = drift_starts(np.load(episode / "actions.npy", allow_pickle=False))
         metres = distance_driven(rewards)
         steps = min(len(rewards), int(np.searchsorted(metres, stretch[1])) + 1)
         inside = (metres[:steps] >= stretch[0]) & (metres[:steps] < stretch[1])
-        onset = drift[:steps] & ~np.concatenate([[False], drift[:steps - 1]])
+        onset = starts[:steps]
         target = lap_target(meta)
         logits = np.stack([replay_logits(policy, episode, target + o, steps) for o in offsets])
         rows.append(dict(episode=name, steps=len(rewards), target=target,

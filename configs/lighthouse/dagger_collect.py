@@ -139,8 +139,6 @@ def _seeded_macro_lanes() -> dict:
         "tcm": (1_200_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES, {}),
         "tcx": (1_300_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES,
                 dict(steer_noise=EXPLORE_NOISE)),
-        "tcs": (1_800_000, e2e_top.workdir, E2E_TARGETS, E2E_EPISODES,
-                dict(drift_sample=True, drift_band=SAMPLE_BAND)),
         **{lanes[noise]: (base + 100_000 * noise, lambda n, s, f=family: e2e_top.workdir(n, s, f),
                           E2E_TARGETS, E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE) if noise else {})
            for family, base in (("full", 1_400_000), ("bc", 1_600_000))
@@ -148,7 +146,7 @@ def _seeded_macro_lanes() -> dict:
         **{e2e_top.SAMPLE_LANES[family]: (base, lambda n, s, f=family: e2e_top.workdir(n, s, f),
                                           E2E_TARGETS, E2E_EPISODES,
                                           dict(drift_sample=True, drift_band=SAMPLE_BAND))
-           for family, base in (("full", 1_900_000), ("bc", 2_000_000))},
+           for family, base in (("drift", 1_800_000), ("full", 1_900_000), ("bc", 2_000_000))},
     }
 
 

@@ -265,9 +265,13 @@ def train_ss(n: int, seed: int = 0, family: str = "drift") -> dict:
 def train_ds(n: int, seed: int = 0) -> dict:
     """train_ss's round n at the recipe's return scale (no model.rtg_scale flag)."""
     base = train_ss(n, seed)
-    r = f"{paths.CLOSED}/drift_top_c{n}_ds{_suffix(seed)}"
+    r = ds_workdir(n, seed)
     return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
                 args=[a for a in base["args"] if not a.startswith("--config.model.rtg_scale=")])
+
+
+def ds_workdir(n: int, seed: int = 0) -> str:
+    return f"{paths.CLOSED}/drift_top_c{n}_ds{_suffix(seed)}"
 
 
 def ss_workdir(n: int, seed: int = 0, family: str = "drift") -> str:
@@ -311,7 +315,7 @@ def _rows(seed: int, targets, name: str, final: bool = False) -> list[str]:
             out += row(n, seed, targets, ss_name(n, name) if final
                        else name.replace("}_", "}_ss_", 1), ss_workdir(n, seed))
         if n in DS_ROUNDS[seed]:
-            out += row(n, seed, targets, name.replace("}_", "}_ds_", 1), train_ds(n, seed)["workdir"])
+            out += row(n, seed, targets, name.replace("}_", "}_ds_", 1), ds_workdir(n, seed))
     return out
 
 
