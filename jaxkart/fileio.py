@@ -84,6 +84,14 @@ def remove_temporaries(directory: str | os.PathLike, stem: str | None = None) ->
     return removed
 
 
+def finished_files(directory: str | os.PathLike, pattern: str) -> list[Path]:
+    """The files under `directory` (subdirectories too) matching `pattern`, sorted, without the
+    hidden temporaries of writes still under way or killed (`.<stem>.<pid>.tmp<suffix>` keeps
+    the suffix, so a plain `rglob("*.json")` would count them)."""
+    return sorted(p for p in Path(directory).rglob(pattern)
+                  if p.is_file() and not p.name.startswith("."))
+
+
 def fsync_path(path) -> None:
     """Flushes a file's or a directory's entry to disk."""
     fd = os.open(path, os.O_RDONLY)

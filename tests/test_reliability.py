@@ -29,7 +29,7 @@ import pytest
 from conftest import TINY_IMAGES, tiny_dt_config, write_synthetic_store
 
 from configs import default
-from jaxkart import checkpoints, episode_store, input_pipeline, models, training
+from jaxkart import checkpoints, episode_store, fileio, input_pipeline, models, training
 from jaxkart import metrics as metrics_lib
 from jaxkart.evaluation import checks, episodes
 from jaxkart.evaluation import protocol as proto
@@ -818,10 +818,24 @@ def test_training_killed_at_five_points_ends_bit_identical(clean_store, tmp_path
                "an uninterrupted run")
 
 
+def test_finished_files_leave_out_a_killed_writes_temporary(tmp_path):
+    runs = tmp_path / "runs" / "coach"
+    fileio.write_json(runs / "run_0000.json", {"steps": 600})
+    tmp = fileio.temporary_path(runs / "run_0001.json")
+    tmp.write_text('{"steps": 601}')  # whole, but killed before its rename
+    assert tmp.name.endswith(".json") and tmp.name.startswith(".")
+    assert fileio.finished_files(tmp_path, "*.json") == [runs / "run_0000.json"]
+    assert fileio.finished_files(tmp_path / "absent", "*.json") == []
+    from jaxkart.evaluation.compare import read_records
+    assert list(read_records(tmp_path)) == ["coach/run_0000.json"]
+
+
 @pytest.mark.game
 @pytest.mark.slow
 def test_evaluation_killed_at_five_points_keeps_its_runs(tmp_path):
-    args = ["evaluate.py", "--controllers", "coach,coach_drift", "--runs", 5,
+    runs = 10  # enough items that the job is still going at the fifth kill point
+    items = 2 * (runs + 1)  # the unperturbed run too
+    args = ["evaluate.py", "--controllers", "coach,coach_drift", "--runs", runs,
             "--max_steps", 60, "--workers", 2]
     straight = tmp_path / "straight"
     job = Job([*args, "--out", straight])
@@ -831,24 +845,27 @@ def test_evaluation_killed_at_five_points_keeps_its_runs(tmp_path):
     kept = {}
 
     def check():
-        for path in sorted((out / "runs").rglob("*.json")) if out.is_dir() else []:
-            assert episodes.read_record(path) is not None, path  # whole runs only
+        # a kill between a run's write and its rename leaves a hidden temporary; the runs
+        # themselves are whole
+        for path in fileio.finished_files(out / "runs", "*.json"):
+            assert episodes.read_record(path) is not None, path
             kept.setdefault(str(path), (path.stat().st_ino, path.stat().st_mtime_ns))
 
     kills = kill_points([*args, "--out", out], r"^  \S.* \(seed \d+", r"^evaluate: ", check)
     assert len(kills) >= 5
-    assert 1 <= len(kept) < 12, "killed part-way"
+    assert 1 <= len(kept) < items, "killed part-way"
     job = Job([*args, "--out", out])
     assert job.finish() == 0, "".join(job.output)[-3000:]
     # finished runs were kept as they were, not redone
     assert {p: (Path(p).stat().st_ino, Path(p).stat().st_mtime_ns) for p in kept} == kept
+    assert not list((out / "runs").rglob(".*.tmp*")), "the rerun cleans up the temporaries"
     from jaxkart.evaluation.compare import comparable
 
     def records(directory):
         return {str(p.relative_to(directory)): comparable(json.loads(p.read_text()))
-                for p in sorted((directory / "runs").rglob("*.json"))}
+                for p in fileio.finished_files(directory / "runs", "*.json")}
 
-    assert records(out) == records(straight) and len(records(out)) == 12
+    assert records(out) == records(straight) and len(records(out)) == items
     summary = [json.loads((d / "summary.json").read_text()) for d in (out, straight)]
     assert summary[0]["table"] == summary[1]["table"]
     assert summary[0]["paired"] == summary[1]["paired"]

@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from jaxkart import fileio
 from jaxkart.rollout import EpisodeDigest
 
 # What a rerun may change: the timings, the machine's id, the video's path, the worker.
@@ -56,7 +57,7 @@ def read_records(out: Path) -> dict[str, dict]:
     if not runs.is_dir():
         raise SystemExit(f"error: {out} holds no runs/ directory: give an evaluation's --out")
     return {p.relative_to(runs).as_posix(): json.loads(p.read_text())
-            for p in sorted(runs.rglob("*.json"))}
+            for p in fileio.finished_files(runs, "*.json")}
 
 
 def compare(first: Path, second: Path) -> dict[str, dict]:

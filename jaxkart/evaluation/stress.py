@@ -155,7 +155,7 @@ def run(controllers: list[str], out: Path, *, conditions: list[str], repeats: in
     expected = len(controllers) * (runs + 1)
     for condition, name in plays:
         directory = out / name
-        done = len(list((directory / "runs").rglob("*.json"))) if directory.is_dir() else 0
+        done = len(fileio.finished_files(directory / "runs", "*.json"))
         if done >= expected:
             continue
         if not quiet:
