@@ -85,7 +85,11 @@ def stage_times(times_file: Path | None, logs: list[Path]) -> dict[str, float]:
     return seconds
 
 
-def plot(families, references: dict[str, dict], path: Path) -> None:
+DEFAULT_TITLE = "closed-loop rounds on lighthouse (round 0: the coach's data only)"
+
+
+def plot(families, references: dict[str, dict], path: Path, *, goal: float | None = None,
+         title: str = DEFAULT_TITLE) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,6 +103,8 @@ def plot(families, references: dict[str, dict], path: Path) -> None:
     for name, row in references.items():
         ax_steps.axhline(row["steps"]["median"], color=REFERENCE_STYLES[name], linestyle="--",
                          linewidth=1, label=f"{name} {row['steps']['median']:g}")
+    if goal is not None:
+        ax_steps.axhline(goal, color="black", linestyle=":", linewidth=1.2, label=f"goal {goal:g}")
     ax_steps.set_xlabel("round")
     ax_steps.set_ylabel("median steps per lap (20 runs; 850 = not finished)")
     ax_finish.set_xlabel("round")
@@ -108,7 +114,7 @@ def plot(families, references: dict[str, dict], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.xaxis.get_major_locator().set_params(integer=True)
     ax_steps.legend(fontsize=7)
-    fig.suptitle("closed-loop rounds on lighthouse (round 0: the coach's data only)", fontsize=9)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fileio.save_figure(fig, path)
     plt.close(fig)
@@ -121,13 +127,19 @@ def paired_with(summary: dict, controller: str, reference: str) -> dict | None:
     return None
 
 
-def markdown(summary: dict, families, store_rows: list[dict], times: dict[str, float]) -> str:
+def markdown(summary: dict, families, store_rows: list[dict], times: dict[str, float],
+             goal: float | None = None) -> str:
     out = ["# Closed-loop rounds on lighthouse", "",
            "Made by `python -m jaxkart.rounds_report` from the evaluation below (20 runs per row, "
            "seeds 1234+, the same evaluation for every row) and the rounds' episode stores.", "",
-           "## Laps per round", "",
-           "| Model | Round | Median | Mean | Min | Finish rate | Mean rescues | Drift share | "
-           "vs coach_drift (faster/tied/slower, p) |", "|---" * 9 + "|"]
+           "## Laps per round", ""]
+    if goal is not None:
+        met = [f"{key} (round {rows[-1][0]})" for key, rows in sorted(families.items())
+               if rows[-1][1]["steps"]["median"] <= goal and rows[-1][1]["finish_rate"] == 1.0]
+        out += [f"Goal: a median of at most {goal:g} steps with every lap finished. Met at the "
+                f"last round by: {', '.join(met) if met else 'none'}.", ""]
+    out += ["| Model | Round | Median | Mean | Min | Finish rate | Mean rescues | Drift share | "
+            "vs coach_drift (faster/tied/slower, p) |", "|---" * 9 + "|"]
     for key, rows in sorted(families.items()):
         for round_, row in rows:
             pair = paired_with(summary, row["controller"], "coach_drift")
@@ -148,7 +160,7 @@ def markdown(summary: dict, families, store_rows: list[dict], times: dict[str, f
             "DAgger's beta for the planner; alone for the DriftModel), every step labelled by "
             "the coach. Steps of finished episodes.", "", dataset_stats.markdown(store_rows)]
     if times:
-        out += ["", "## Time per stage (this machine, 2 cores, two lanes side by side)", "",
+        out += ["", "## Time per stage (this machine, 2 cores; the longest successful run of each)", "",
                 "| stage | minutes |", "|---|---|"]
         out += [f"| {stage} | {seconds / 60:.1f} |" for stage, seconds in times.items()]
     return "\n".join(out) + "\n"
@@ -178,6 +190,8 @@ def main(argv=None) -> int:
     parser.add_argument("--times", default="runs/experiment_times.jsonl")
     parser.add_argument("--log", action="append", default=[], help="an experiment log")
     parser.add_argument("--out", required=True, help="where to write the report")
+    parser.add_argument("--goal", type=float, help="a goal's median steps, drawn as a line")
+    parser.add_argument("--title", default=DEFAULT_TITLE, help="the figure's title")
     args = parser.parse_args(argv)
     source, out = Path(args.eval), Path(args.out)
     if not (source / "summary.json").exists():
@@ -199,8 +213,8 @@ def main(argv=None) -> int:
         store_rows += [r for r in dataset_stats.store_rows(store) if r["controller"] == "all"]
     times = stage_times(Path(args.times), [Path(p) for p in args.log])
     out.mkdir(parents=True, exist_ok=True)
-    plot(families, references, out / "rounds.png")
-    fileio.write_text(out / "rounds.md", markdown(summary, families, store_rows, times))
+    plot(families, references, out / "rounds.png", goal=args.goal, title=args.title)
+    fileio.write_text(out / "rounds.md", markdown(summary, families, store_rows, times, args.goal))
     fileio.write_json(out / "summary.json", summary)
     for name in ("results.md", "runs.csv", "median_steps.png", "median_return.png"):
         if (source / name).exists():

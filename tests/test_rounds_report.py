@@ -61,3 +61,19 @@ def test_series_name_a_lanes_rows_whatever_they_are_called(tmp_path):
     assert "Planner" not in text.split("## Each round")[0]  # only the series are drawn
     assert rounds_report.main([*args, "--series", "e2e_s0=DriftModel_e2e_r9_s0"]) == 2
     assert rounds_report.main([*args, "--series", "e2e_s0"]) == 2
+
+
+def test_a_goal_line_names_the_series_that_meet_it_at_their_last_round(tmp_path):
+    table = [row("coach_drift", 606), row("a_r0", 599), row("a_r1", 580),
+             row("b_r0", 590), row("b_r1", 581, 0.95), row("c_r0", 580), row("c_r1", 590)]
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "summary.json").write_text(json.dumps({"table": table, "paired": []}))
+    out = tmp_path / "out"
+    assert rounds_report.main(["--eval", str(tmp_path / "eval"), "--out", str(out),
+                               "--times", str(tmp_path / "t"), "--goal", "583",
+                               "--title", "the final recipe", "--series", "A=a_r0,a_r1",
+                               "--series", "B=b_r0,b_r1", "--series", "C=c_r0,c_r1"]) == 0
+    text = (out / "rounds.md").read_text()
+    # B is fast enough but lost a lap; C met it at round 0 only
+    assert "at most 583 steps with every lap finished. Met at the last round by: A (round 1)." in text
+    assert (out / "rounds.png").read_bytes()[:4] == b"\x89PNG"
