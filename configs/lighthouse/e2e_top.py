@@ -109,7 +109,7 @@ DS_ROUNDS = {0: (3,), 1: (), 2: ()}
 # (session 27: the DriftModel's 580, 580 and 579, each 20/20).
 FINAL_ROUND = 3
 # The other families' rounds (by seed) that train the ss variant too, with OTHER_ROUNDS.
-OTHER_SS_ROUNDS = {"full": {0: (3,)}}
+OTHER_SS_ROUNDS = {"full": {0: (3,), 1: (3,), 2: (3,)}, "bc": {0: (3,), 1: (3,), 2: (3,)}}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -126,7 +126,9 @@ LANES = FAMILY_LANES["drift"]
 # The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
 # The FullModel's seed 0 through round 3, and OTHER_SS_ROUNDS's drawn decisions there: the
 # DriftModel's recipe of session 27.
-OTHER_ROUNDS = {"full": {0: 3}}
+# Session 28: its seeds 1 and 2 and the behaviour-cloning control's three seeds through the same
+# lane (their round-1 models trained first by this file: none is committed).
+OTHER_ROUNDS = {"full": {0: 3, 1: 3, 2: 3}, "bc": {0: 3, 1: 3, 2: 3}}
 # Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
 # of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
 OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
