@@ -109,6 +109,10 @@ class PolicyActor(Actor):
                                     cooldown_steps=self.hold.cooldown_steps)
         if self.drift_from:
             self.description["drift_from"] = drift_from
+        model_config = getattr(policy, "model_config", None)
+        threshold = 0.0 if model_config is None else model_config.get("acceleration_threshold", 0.0)
+        if threshold:
+            self.description["acceleration_threshold"] = float(threshold)
         self._policy = self._own = self._out = None
 
     def reset(self, seed, target_return=None):

@@ -66,6 +66,9 @@ def default_model_config() -> ml_collections.ConfigDict:
     # same network and parameters, the return token carries no information)
     c.predict = ("steer", "acceleration", "drift")  # predicted actions; the others are fixed
     c.fixed_actions = {"steer": 0.0, "acceleration": 1.0, "drift": 0.0, "brake": 0.0}  # unpredicted
+    c.acceleration_threshold = 0.0  # > 0: the executed acceleration is a decision, full (1)
+    # where the head's output exceeds it, none (0) elsewhere (the coach's throttle is 0 or 1,
+    # and an MSE head fit to it drives at 0.94-0.98 of full); 0: the output as it is
     c.fixed_action_inputs = True  # feed fixed_actions (not the data's) for unpredicted actions'
     # inputs to the action token, as the policy does at evaluation
     c.hidden_action_inputs = ()  # predicted actions whose past values the action tokens do not

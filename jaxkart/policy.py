@@ -43,14 +43,20 @@ def _model_config(config):
 def outputs_to_action(outputs: dict, model_config, drift_threshold: float = 0.0) -> jax.Array:
     """Model outputs (each [...]) -> the executed action [..., 4] (steer, accel, drift, brake).
 
-    Predicted steer/acceleration are used as they are; predicted drift is logit >
-    `drift_threshold` (0: probability > 1/2; below 0 drifts more often), brake logit > 0;
-    actions not in `model_config.predict` take their `fixed_actions` value.
+    Predicted steer is used as it is, and acceleration too unless
+    `model_config.acceleration_threshold` T > 0: then it is 1 where the output exceeds T, else
+    0; predicted drift is logit > `drift_threshold` (0: probability > 1/2; below 0 drifts more
+    often), brake logit > 0; actions not in `model_config.predict` take their `fixed_actions`
+    value.
     """
     predict, fixed = model_config.predict, model_config.fixed_actions
+    threshold = float(model_config.get("acceleration_threshold", 0.0))
+    acceleration = outputs["acceleration"]
+    if threshold > 0:
+        acceleration = (acceleration > threshold).astype(jnp.float32)
     values = {
         "steer": outputs["steer"],
-        "acceleration": outputs["acceleration"],
+        "acceleration": acceleration,
         "drift": (outputs["drift_logit"] > drift_threshold).astype(jnp.float32),
         "brake": (outputs["brake_logit"] > 0).astype(jnp.float32),
     }
@@ -152,14 +158,23 @@ def policy_step(model_config, variables, state, image, velocity, rotation, retur
 
 
 def _init_context(pol, config, variables, target_return, max_steps, drift_threshold,
-                  drift_sample: bool = False, drift_band: float = 0.0) -> None:
+                  drift_sample: bool = False, drift_band: float = 0.0,
+                  acceleration_threshold: float | None = None) -> None:
     """What Policy and NaivePolicy share: model config, variables, target, max_steps, window,
-    the drift threshold, whether drift is sampled, and the band a sampled draw stays in."""
+    the drift threshold, whether drift is sampled, the band a sampled draw stays in, and the
+    acceleration decision's threshold (None: the model config's)."""
     if float(drift_band) < 0 or (float(drift_band) and not drift_sample):
         raise ValueError(f"drift_band must be >= 0, and applies with drift_sample only, not "
                          f"{drift_band} (drift_sample={drift_sample})")
     pol.drift_band = float(drift_band)
     pol.model_config = _model_config(config)
+    if acceleration_threshold is not None:
+        if not 0.0 <= float(acceleration_threshold) < 1.0:
+            raise ValueError(f"acceleration_threshold must be in [0, 1), not "
+                             f"{acceleration_threshold}")
+        pol.model_config = pol.model_config.copy_and_resolve_references()
+        with pol.model_config.unlocked():
+            pol.model_config.acceleration_threshold = float(acceleration_threshold)
     pol.variables = variables
     pol.target_return = float(target_return)
     pol.drift_threshold = float(drift_threshold)
@@ -178,9 +193,9 @@ class Policy:
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
                  drift_threshold: float = 0.0, drift_sample: bool = False,
-                 drift_band: float = 0.0):
+                 drift_band: float = 0.0, acceleration_threshold: float | None = None):
         _init_context(self, config, variables, target_return, max_steps, drift_threshold,
-                      drift_sample, drift_band)
+                      drift_sample, drift_band, acceleration_threshold)
         k = int(self.model_config.context_length)
         self.mode = "kv_cache" if self.window is None else "window"
         if self.window is not None and self.window > 256:
@@ -262,7 +277,8 @@ def _drift_threshold(pol) -> np.float32:
 
 def make_policy_fn(config, variables, *, target_return: float,
                    max_steps: int | None = None, drift_threshold: float = 0.0,
-                   drift_sample: bool = False, drift_band: float = 0.0) -> Policy:
+                   drift_sample: bool = False, drift_band: float = 0.0,
+                   acceleration_threshold: float | None = None) -> Policy:
     """A `Policy` for `variables` {"params", "batch_stats"} of `config` (full or model config).
 
     max_steps: the longest episode (default config.model.max_timestep); it sizes the kv cache and
@@ -273,10 +289,12 @@ def make_policy_fn(config, variables, *, target_return: float,
     generator seeded by `reset(seed=...)`, so an episode replays exactly).
     drift_band: with drift_sample, B > 0 draws only the decisions whose logit is within B of
     the threshold; the others are taken as without sampling (0: every decision drawn).
+    acceleration_threshold: T in (0, 1) makes the acceleration full where the head's output
+    exceeds T, none elsewhere; 0: the output as it is; None: the model config's.
     """
     return Policy(config, variables, target_return=target_return, max_steps=max_steps,
                   drift_threshold=drift_threshold, drift_sample=drift_sample,
-                  drift_band=drift_band)
+                  drift_band=drift_band, acceleration_threshold=acceleration_threshold)
 
 
 def make_policy_fn_from_checkpoint(checkpoint_dir, *, target_return: float,
@@ -307,8 +325,9 @@ class NaivePolicy:
     """
 
     def __init__(self, config, variables, *, target_return: float, max_steps: int | None = None,
-                 drift_threshold: float = 0.0):
-        _init_context(self, config, variables, target_return, max_steps, drift_threshold)
+                 drift_threshold: float = 0.0, acceleration_threshold: float | None = None):
+        _init_context(self, config, variables, target_return, max_steps, drift_threshold,
+                      acceleration_threshold=acceleration_threshold)
         model = models.DecisionTransformer(self.model_config)
         self._forward = jax.jit(functools.partial(model.apply, train=False))
         self.reset()

@@ -161,6 +161,15 @@ def test_parse_controllers():
     for bad in ("dt:runs/full#drift_band=3", "dt:runs/full#drift_sample=1#drift_band=0"):
         with pytest.raises(EvaluationError, match="drift_band=B needs"):
             parse_controller(bad)
+    # The acceleration as a decision: its name and identity; a plain spec leaves the model's.
+    decided = parse_controller("dt:runs/full#target=300#acceleration_threshold=0.5")
+    assert decided.name == "dt:full#target=300#acceleration_threshold=0.5"
+    assert decided.acceleration_threshold == 0.5
+    assert decided.describe()["acceleration_threshold"] == 0.5
+    assert own.acceleration_threshold is None and "acceleration_threshold" not in own.describe()
+    for bad in ("dt:runs/full#acceleration_threshold=1", "dt:runs/full#acceleration_threshold=-0.1"):
+        with pytest.raises(EvaluationError, match="acceleration_threshold=T needs 0 <= T < 1"):
+            parse_controller(bad)
     # The drift macro: a hold and its cooldown, in the name and the identity.
     held = parse_controller("dt:runs/full#target=360#hold=16#cooldown=6")
     assert held.name == "dt:full#target=360#hold=16#cooldown=6"

@@ -733,3 +733,55 @@ def test_dt_loss_uses_the_target_actions():
     labelled, _ = training.dt_loss_sums(
         outputs, dict(batch, target_actions=jnp.ones((1, 4, 4))), ("steer",))
     assert float(plain["steer"]) == 0.0 and float(labelled["steer"]) == 4.0
+
+
+def test_the_full_models_acceleration_decision_lane_is_the_full_lane_with_one_flag():
+    """e2e_top's "fulla": the FullModel's lane with model.acceleration_threshold in every
+    training (so its rollouts and rows decide the throttle), from the FullModel's round-1
+    models (trained once per seed), its own stores and race seeds; its FINAL_ROUND ss rows are
+    the issue's FullModel_final_sS, and the continuous lane's the same round is _top_c3_ss."""
+    from configs.lighthouse import dagger_collect, e2e_macro, e2e_rounds, e2e_top
+
+    stages = e2e_top.stages()
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    assert len(names) == len(by_name)
+    flag = f"--config.model.acceleration_threshold={e2e_top.ACCELERATION_THRESHOLD:g}"
+    final = e2e_top.FINAL_ROUND
+    for seed, last in e2e_top.OTHER_ROUNDS["fulla"].items():
+        tail = f"_s{seed}" if seed else ""
+        assert e2e_top.start(seed, "fulla") == e2e_top.start(seed, "full")
+        if seed not in e2e_top.OTHER_COMMITTED_R1["full"]:  # the full lane's round 1, once
+            r1 = f"full_e2e_r1_expert{tail}"
+            assert e2e_top.start(seed, "fulla") == e2e_rounds.learner(1, seed, "full")
+            assert names.index(r1) < names.index(f"fulla_top_c0{tail}")
+        for n in range(last + 1):
+            mine, theirs = by_name[f"fulla_top_c{n}{tail}"], by_name[f"full_top_c{n}{tail}"]
+            assert flag in mine["args"] and flag not in theirs["args"]
+            assert all(a in mine["args"] for a in e2e_macro.FAMILY_ARGS["full"])
+            assert _arg(mine, "init_from") == (e2e_top.workdir(n - 1, seed, "fulla") if n
+                                               else e2e_top.start(seed, "full"))
+            assert "fam_r" in _arg(mine, "data.store") or n == 0
+            assert "fcm_r" not in _arg(mine, "data.store")
+            # the same recipe otherwise
+            strip = [a for a in mine["args"] if a != flag and not a.startswith(
+                ("--config.data.store=", "--config.init_from=", "--config.data.top_exempt="))]
+            assert strip == [a for a in theirs["args"] if not a.startswith(
+                ("--config.data.store=", "--config.init_from=", "--config.data.top_exempt="))]
+            for lane in ("fam", "fax") if n else ():
+                config = dagger_collect.get_config(f"{lane}{n}{tail}")
+                assert config.schedule[0]["learner"] == f"dt:{e2e_top.workdir(n - 1, seed, 'fulla')}"
+                assert config.store == f"data/closed_loop/{lane}_r{n}{tail}"
+        [group] = dagger_collect.get_config(f"fas{final}{tail}").schedule
+        assert group["drift_sample"] and group["learner"].endswith(f"fulla_top_c{final - 1}{tail}")
+        rows = by_name[f"eval_fulla_top_c{tail}"]["args"][1].split(",")
+        assert f"FullModel_final_s{seed}=dt:runs/closed_loop/fulla_top_c{final}_ss{tail}#" in ",".join(rows)
+        assert f"FullModel_acc_top_c0_s{seed}=dt:runs/closed_loop/fulla_top_c0{tail}#" in ",".join(rows)
+        theirs = by_name[f"eval_full_top_c{tail}"]["args"][1]
+        assert f"FullModel_top_c{final}_ss_s{seed}=dt:runs/closed_loop/full_top_c{final}_ss{tail}#" in theirs
+        assert "FullModel_final_s" not in theirs
+    seeds = {}  # every collection of the file on race seeds of its own, none the protocol's
+    for stage in stages:
+        if stage["run"] == "collect":
+            for spec in collect.expand_schedule(load_config(stage["config"])):
+                assert seeds.setdefault(spec.seed, stage["name"]) == stage["name"], spec.seed
+    assert not set(seeds) & set(range(1234, 1254))

@@ -186,6 +186,39 @@ def test_drift_threshold_moves_the_executed_drift(kv_setup):
             np.testing.assert_array_equal(actions[:, 2], expected)
 
 
+def test_an_acceleration_threshold_makes_the_throttle_a_decision(kv_setup):
+    """acceleration_threshold=T: the executed acceleration is 1 where the head's output exceeds
+    T, else 0 (as the policy's argument or the model config's); 0: the output as it is."""
+    config, variables, _ = kv_setup
+    assert "acceleration" in config.model.predict
+    observations = random_observations(config.model, 12, seed=5)
+    free = run_episode(policy.make_policy_fn(config, variables, target_return=40.0,
+                                             max_steps=40), observations)
+    raw = free["outputs"]["acceleration"]
+    np.testing.assert_allclose(free["actions"][:, 1], raw, rtol=1e-6)  # continuous
+    threshold = float(np.median(raw))
+    decided = run_episode(policy.make_policy_fn(config, variables, target_return=40.0,
+                                                max_steps=40, acceleration_threshold=threshold),
+                          observations)
+    raw = decided["outputs"]["acceleration"]
+    np.testing.assert_array_equal(decided["actions"][:, 1], raw > threshold)
+    assert 0 < decided["actions"][:, 1].sum() < len(observations)
+    carried = config.copy_and_resolve_references()
+    carried.model.acceleration_threshold = threshold  # a model trained with it drives so too
+    again = run_episode(policy.make_policy_fn(carried, variables, target_return=40.0,
+                                              max_steps=40), observations)
+    np.testing.assert_array_equal(again["actions"], decided["actions"])
+    naive = run_episode_naive(policy.NaivePolicy(carried, variables, target_return=40.0,
+                                                 max_steps=40), observations, seed=0)
+    np.testing.assert_array_equal(naive[:, 1], decided["actions"][:, 1])
+    off = run_episode(policy.make_policy_fn(carried, variables, target_return=40.0, max_steps=40,
+                                            acceleration_threshold=0.0), observations)
+    np.testing.assert_allclose(off["actions"], free["actions"], rtol=1e-6)
+    assert config.model.acceleration_threshold == 0.0  # the caller's config is left as it was
+    with pytest.raises(ValueError, match="acceleration_threshold"):
+        policy.make_policy_fn(config, variables, target_return=40.0, acceleration_threshold=1.5)
+
+
 def test_sampled_drift_follows_the_predicted_probability_and_the_seed(kv_setup):
     """drift_sample: drift iff logit > logit(u_t), u_t the episode's seeded draws; one trace."""
     config, variables, _ = kv_setup

@@ -99,7 +99,7 @@ RTG_SCALE = 10.0
 # dagger_collect.py:tcsN; the rs variant's data and scale, and those laps kept beside them).
 # A deterministic DT's own laps show one action per state, so their returns cannot teach it
 # which decision pays; drawn decisions show both, each with its return.
-SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs"}  # each family's drawn-decision lane
+SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs", "fulla": "fas"}  # drawn-decision lanes
 SAMPLE_LANE = SAMPLE_LANES["drift"]
 SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 # Each seed's rounds that also train ss without the finer scale (drift_top_cN_ds[_sS]: the
@@ -109,7 +109,7 @@ DS_ROUNDS = {0: (3,), 1: (), 2: ()}
 # (session 27: the DriftModel's 580, 580 and 579, each 20/20).
 FINAL_ROUND = 3
 # The other families' rounds (by seed) that train the ss variant too, with OTHER_ROUNDS.
-OTHER_SS_ROUNDS = {"full": {0: (3,), 1: (3,), 2: (3,)}, "bc": {0: (3,), 1: (3,), 2: (3,)}}
+OTHER_SS_ROUNDS = {family: {0: (3,), 1: (3,), 2: (3,)} for family in ("full", "bc", "fulla")}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -121,18 +121,31 @@ TARGETS = (300, 340)
 PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED)
 ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
 # each family's rollouts, without and with steering noise (dagger_collect.py)
-FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "bcx")}
+FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "bcx"),
+                "fulla": ("fam", "fax")}
 LANES = FAMILY_LANES["drift"]
 # The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
 # The FullModel's seed 0 through round 3, and OTHER_SS_ROUNDS's drawn decisions there: the
 # DriftModel's recipe of session 27.
 # Session 28: its seeds 1 and 2 and the behaviour-cloning control's three seeds through the same
 # lane (their round-1 models trained first by this file: none is committed).
-OTHER_ROUNDS = {"full": {0: 3, 1: 3, 2: 3}, "bc": {0: 3, 1: 3, 2: 3}}
+OTHER_ROUNDS = {"full": {0: 3, 1: 3, 2: 3}, "bc": {0: 3, 1: 3, 2: 3}, "fulla": {0: 3, 1: 3, 2: 3}}
+# Session 28: the FullModel's seed 0 through that lane lapped in 590 (FullModel_top_c3_ss_s0,
+# 20/20): its MSE acceleration head, fit to the coach's throttle of 0 or 1, drives at 0.94-0.98
+# of full on 18-40 % of its steps. "fulla" is the same FullModel lane with the acceleration a
+# decision (model.acceleration_threshold: full where the head's output exceeds 1/2, the
+# Bernoulli reading of that head, as the drift's logit > 0), in every round's rollouts and rows.
+ACCELERATION_THRESHOLD = 0.5
+# A family that is another's network with flags added: (that family, the flags). It starts from
+# that family's round-1 model and trains as it does.
+DERIVED = {"fulla": ("full", [f"--config.model.acceleration_threshold={ACCELERATION_THRESHOLD:g}"])}
+# The rows' stems of a derived family (its final rows take MODEL's <Model>_final_sS); the family
+# it derives from then names its final rows <Model>_top_cN_ss_sS.
+ROW_STEM = {"fulla": "FullModel_acc"}
 # Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
 # of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
 OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
-MODEL = e2e_macro_shipped.ROW  # each family's rows' model name
+MODEL = {**e2e_macro_shipped.ROW, "fulla": "FullModel"}  # each family's rows' model name
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
 
@@ -144,9 +157,15 @@ def workdir(n: int, seed: int = 0, family: str = "drift") -> str:
     return f"{paths.CLOSED}/{family}_top_c{n}{_suffix(seed)}"
 
 
+def base_family(family: str) -> str:
+    """The family whose round-1 model and training recipe a family takes (DERIVED)."""
+    return DERIVED.get(family, (family, []))[0]
+
+
 def start(seed: int, family: str = "drift") -> str:
     """Whom round 0 starts from: the lane's round-1 model of that seed and family (committed,
-    or trained by the seed's own stages)."""
+    or trained by the seed's own stages; a derived family's: its base family's)."""
+    family = base_family(family)
     committed = COMMITTED_R1 if family == "drift" else OTHER_COMMITTED_R1.get(family, {})
     return committed.get(seed) or e2e_rounds.learner(1, seed, family)
 
@@ -159,9 +178,10 @@ def rollouts(n: int, seed: int = 0, family: str = "drift") -> list[str]:
 
 def train(n: int, seed: int = 0, family: str = "drift") -> dict:
     # the lane's recipe, labels, seeds and the family's outputs
-    base = e2e_rounds.train(1, seed, e2e_rounds.LANE, family)
+    base = e2e_rounds.train(1, seed, e2e_rounds.LANE, base_family(family))
     keep = [a for a in base["args"] if not a.startswith(
         ("--config.init_from=", "--config.data.store=", "--config.train.steps="))]
+    keep += DERIVED.get(family, ("", []))[1]
     mine = rollouts(n, seed, family)
     extra = [f"--config.data.top_exempt={','.join(mine)}"] if mine else []
     r = workdir(n, seed, family)
@@ -290,9 +310,15 @@ def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{
             f"#hold={hold}#cooldown={cooldown}" for t in targets]
 
 
+def final_family(family: str) -> bool:
+    """Whether a family's FINAL_ROUND ss rows carry the issue's final names: not a family that
+    another derives from (the derived one's are the recipe's)."""
+    return not any(base == family for base, _ in DERIVED.values())
+
+
 def ss_name(n: int, name: str, family: str = "drift") -> str:
     """The ss variant's row name: FINAL_ROUND's is the issue's <Model>_final_s{seed}."""
-    return (MODEL[family] + "_final_s{seed}" if n == FINAL_ROUND
+    return (MODEL[family] + "_final_s{seed}" if n == FINAL_ROUND and final_family(family)
             else name.replace("}_", "}_ss_", 1))
 
 
@@ -333,7 +359,10 @@ def _round1_lane(seed: int, family: str = "drift") -> list[dict]:
 def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
     """A family's rounds 0..rounds of one training seed, its round-1 model first where none is
     committed, then its protocol rows (no screen: the DriftModel's picked the target)."""
-    out = [] if seed in OTHER_COMMITTED_R1.get(family, {}) else _round1_lane(seed, family)
+    base = base_family(family)
+    made = seed in OTHER_COMMITTED_R1.get(base, {}) or (  # committed, or the base family's lane
+        base != family and seed in OTHER_ROUNDS.get(base, {}))
+    out = [] if made else _round1_lane(seed, base)
     out.append(train(0, seed, family))
     drawn = OTHER_SS_ROUNDS.get(family, {}).get(seed, ())
     for n in range(1, rounds + 1):
@@ -342,7 +371,7 @@ def _other_lane(family: str, seed: int, rounds: int) -> list[dict]:
         if n in drawn:
             out += e2e_rounds._collections((SAMPLE_LANES[family],), n, seed)
             out.append(train_ss(n, seed, family))
-    name = MODEL[family] + "_top_c{n}_s{seed}"
+    name = ROW_STEM.get(family, MODEL[family]) + "_top_c{n}_s{seed}"
     rows = []
     for n in range(rounds + 1):
         rows += row(n, seed, name=name, r=workdir(n, seed, family))

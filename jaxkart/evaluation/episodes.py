@@ -64,7 +64,8 @@ def make_actor(spec: ControllerSpec, protocol: Protocol):
                                     max_steps=protocol.max_steps,
                                     drift_threshold=spec.drift_threshold or 0.0,
                                     drift_sample=spec.drift_sample,
-                                    drift_band=spec.drift_band)
+                                    drift_band=spec.drift_band,
+                                    acceleration_threshold=spec.acceleration_threshold)
         hold = (spec.hold_steps, spec.cooldown_steps) if spec.hold_steps else None
         return actors.PolicyActor(pol, {"workdir": spec.workdir}, hold=hold,
                                   drift_from=spec.drift_from)
@@ -174,6 +175,9 @@ def run_job(job: EpisodeJob) -> dict:
             record["drift_sample"] = True
         if spec.drift_band:
             record["drift_band"] = spec.drift_band
+        threshold = float(actor.policy.model_config.get("acceleration_threshold", 0.0))
+        if threshold:
+            record["acceleration_threshold"] = threshold
     if spec.hold_steps:  # a DT's drift macro, or coach_macro's
         record.update(hold_steps=spec.hold_steps, cooldown_steps=spec.cooldown_steps,
                       drift_holds=actor.describe()["drift_holds"])

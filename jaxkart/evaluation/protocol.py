@@ -18,13 +18,15 @@ Controllers: "coach" (the aim-point coach, drift off: the paper's NoDriftBaselin
 macro, controllers.DRIFT_MACRO: each drift it starts held 16 steps, then none for 6; a reference
 line for the DTs that drive with it, not the paper's), "ai" (the game's AI), any number of
 Decision Transformers "[NAME=]dt:<workdir>[@best|@latest][#target=R][#drift_threshold=L]
-[#drift_sample=1[#drift_band=B]][#drift_from_aim=1][#hold=H[#cooldown=C]]" (R: that DT's own target return, instead of
+[#drift_sample=1[#drift_band=B]][#drift_from_aim=1][#hold=H[#cooldown=C]][#acceleration_threshold=T]" (R: that DT's own target return, instead of
 --target_return; for a sweep, one name per target; L: it drifts when its drift logit exceeds L,
 not 0; drift_sample=1: it drifts with its predicted probability, each step a draw seeded by the
 run's seed, and drift_band=B draws only the decisions whose logit is within B of 0; drift_from_aim=1, for a DT with an aim head (model.aim_head): it drifts by the coach's
 rule on the aim point it predicts, not by its drift output (drift_from_exact_aim=1: on the exact
 aim point, privileged: a diagnostic of what its own onsets cost); hold=H: each drift it starts is held
-H steps, then none for C, default 0: the drift macro of controllers.DriftHold), and
+H steps, then none for C, default 0: the drift macro of controllers.DriftHold; T in (0, 1):
+its acceleration is full where the head's output exceeds T, none elsewhere, 0: the output as it
+is, default: its model config's model.acceleration_threshold), and
 aim-point planners
 "[NAME=]planner:<workdir>[@best|@latest]" (the coach's heuristic, drift on, driving from the
 aim point a trained CNN predicts from the frame; "planner_nodrift:" never drifts). DTs and
@@ -54,14 +56,15 @@ BUILTIN_CONTROLLERS = {
 CONTROLLER_HELP = ("use coach, coach_drift, coach_macro, ai, "
                    "[NAME=]dt:<workdir>[@best|@latest][#target=R|#target_per_metre=K]"
                    "[#drift_threshold=L][#drift_sample=1[#drift_band=B]][#drift_from_aim=1]"
-                   "[#hold=H[#cooldown=C]] or "
+                   "[#hold=H[#cooldown=C]][#acceleration_threshold=T] or "
                    "[NAME=]planner[_nodrift]:<workdir>[@best|@latest] (comma-separated)")
 # Controllers loaded from a training workdir: kind -> the kind of the spec.
 WORKDIR_CONTROLLERS = {"dt": "dt", "planner": "planner", "planner_nodrift": "planner"}
 # "#key=value" after a dt: controller's workdir; target_per_metre: the first return-to-go is that
 # many times the track's lap length (times the laps), for a model that drives many tracks.
 DT_OPTIONS = ("target", "target_per_metre", "drift_threshold", "drift_sample", "drift_band",
-              "hold", "cooldown", "drift_from_aim", "drift_from_exact_aim")
+              "hold", "cooldown", "drift_from_aim", "drift_from_exact_aim",
+              "acceleration_threshold")
 DIFFICULTIES = (0, 1, 2)  # the race difficulties the game takes (jaxkart.env)
 
 
@@ -90,6 +93,8 @@ class ControllerSpec:
     cooldown_steps: int = 0  # dt, coach_macro, with hold_steps: then no drift for this many
     drift_from: str = ""  # dt: "aim" (with an aim head): drift by the coach's rule on its
     # predicted aim; "exact_aim": on the exact one (privileged, a diagnostic); "": its output
+    acceleration_threshold: float | None = None  # dt: full throttle where the output exceeds
+    # it, none elsewhere (0: the output as it is; None: the model config's)
 
     @property
     def render(self) -> bool:
@@ -132,6 +137,8 @@ class ControllerSpec:
             out.update(hold_steps=self.hold_steps, cooldown_steps=self.cooldown_steps)
         if self.drift_from:
             out["drift_from"] = self.drift_from
+        if self.acceleration_threshold is not None:
+            out["acceleration_threshold"] = self.acceleration_threshold
         return out
 
     def effective_target_return(self, protocol: Protocol) -> float:
@@ -165,7 +172,7 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
             raise EvaluationError(f"controller {text!r}: after '#' give target=<a number>, "
                                   f"target_per_metre=<a number>, drift_threshold=<a number>, "
                                   f"drift_sample=1, drift_band=<a number>, drift_from_aim=1, "
-                                  f"drift_from_exact_aim=1, "
+                                  f"drift_from_exact_aim=1, acceleration_threshold=<0..1>, "
                                   f"hold=<steps> or "
                                   f"cooldown=<steps>, each "
                                   f"once, e.g. "
@@ -178,6 +185,9 @@ def _dt_options(text: str, options: str, prefix: str) -> dict[str, float]:
             raise EvaluationError(f"controller {text!r}: {key} is a whole number of steps "
                                   f"(hold >= 1, cooldown >= 0), not {value}")
         values[key] = number
+    if not 0.0 <= values.get("acceleration_threshold", 0.0) < 1.0:
+        raise EvaluationError(f"controller {text!r}: #acceleration_threshold=T needs 0 <= T < 1 "
+                              f"(full throttle where the output exceeds T; 0: the output as it is)")
     if "drift_band" in values and (values["drift_band"] <= 0 or not values.get("drift_sample")):
         raise EvaluationError(f"controller {text!r}: #drift_band=B needs B > 0 and "
                               f"#drift_sample=1 (it bounds the sampled decisions)")
@@ -224,6 +234,7 @@ def parse_controller(text: str) -> ControllerSpec:
         raise EvaluationError(f"controller {text!r}: give #drift_from_aim or "
                               f"#drift_from_exact_aim, not both")
     hold_steps, cooldown_steps = int(options.get("hold", 0)), int(options.get("cooldown", 0))
+    acceleration_threshold = options.get("acceleration_threshold")
     if target_return is not None and target_per_metre is not None:
         raise EvaluationError(f"controller {text!r}: give #target or #target_per_metre, not both")
     which = "best"
@@ -251,13 +262,16 @@ def parse_controller(text: str) -> ControllerSpec:
         name += f"#drift_from_{drift_from}=1"
     if hold_steps and not named:
         name += f"#hold={hold_steps}#cooldown={cooldown_steps}"
+    if acceleration_threshold is not None and not named:
+        name += f"#acceleration_threshold={acceleration_threshold:g}"
     return ControllerSpec(name=name, kind=WORKDIR_CONTROLLERS[prefix],
                           workdir=repo_relative(workdir), which=which,
                           drift=prefix != "planner_nodrift", target_return=target_return,
                           drift_threshold=drift_threshold, target_per_metre=target_per_metre,
                           drift_sample=drift_sample, drift_band=drift_band,
                           hold_steps=hold_steps,
-                          cooldown_steps=cooldown_steps, drift_from=drift_from)
+                          cooldown_steps=cooldown_steps, drift_from=drift_from,
+                          acceleration_threshold=acceleration_threshold)
 
 
 def parse_controllers(items) -> list[ControllerSpec]:
