@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import ml_collections
 import numpy as np
 import pytest
 from conftest import write_collect_config
@@ -186,6 +187,10 @@ def test_a_dts_drift_macro_holds_then_cools_down_and_its_context_sees_it():
     assert actor.act({}, {})["drift"] == 1 and actor.describe()["drift_holds"] == 1
     with pytest.raises(ValueError, match="hold_steps >= 1"):
         actors.PolicyActor(policy, hold=(0, 2))
+    assert "acceleration_threshold" not in actor.describe()  # no model config: none
+    policy.model_config = ml_collections.ConfigDict({"acceleration_threshold": 0.5})
+    # a rollout's meta says its throttle was a decision
+    assert actors.PolicyActor(policy).describe()["acceleration_threshold"] == 0.5
 
 
 class RenderedFakeEnv(FakeEnv):
