@@ -735,11 +735,15 @@ def test_dt_loss_uses_the_target_actions():
     assert float(plain["steer"]) == 0.0 and float(labelled["steer"]) == 4.0
 
 
-def test_the_full_models_acceleration_decision_lane_is_the_full_lane_with_one_flag():
-    """e2e_top's "fulla": the FullModel's lane with model.acceleration_threshold in every
-    training (so its rollouts and rows decide the throttle), from the FullModel's round-1
-    models (trained once per seed), its own stores and race seeds; its FINAL_ROUND ss rows are
-    the issue's FullModel_final_sS, and the continuous lane's the same round is _top_c3_ss."""
+@pytest.mark.parametrize("family,base,model,lanes", [("fulla", "full", "FullModel", "fam fax fas"),
+                                                     ("bca", "bc", "BC", "bam bax bas")])
+def test_the_acceleration_decision_lanes_are_their_base_lanes_with_one_flag(family, base, model,
+                                                                            lanes):
+    """e2e_top's "fulla" ("bca"): the FullModel's (BC control's) lane with
+    model.acceleration_threshold in every training (so its rollouts and rows decide the
+    throttle), from the base family's round-1 models (trained once per seed), its own stores
+    and race seeds; its FINAL_ROUND ss rows are the issue's <Model>_final_sS, and the base
+    lane's of the same round <Model>_top_c3_ss_sS."""
     from configs.lighthouse import dagger_collect, e2e_macro, e2e_rounds, e2e_top
 
     stages = e2e_top.stages()
@@ -747,38 +751,40 @@ def test_the_full_models_acceleration_decision_lane_is_the_full_lane_with_one_fl
     assert len(names) == len(by_name)
     flag = f"--config.model.acceleration_threshold={e2e_top.ACCELERATION_THRESHOLD:g}"
     final = e2e_top.FINAL_ROUND
-    for seed, last in e2e_top.OTHER_ROUNDS["fulla"].items():
+    moving, noisy, drawn = lanes.split()
+    for seed, last in e2e_top.OTHER_ROUNDS[family].items():
         tail = f"_s{seed}" if seed else ""
-        assert e2e_top.start(seed, "fulla") == e2e_top.start(seed, "full")
-        if seed not in e2e_top.OTHER_COMMITTED_R1["full"]:  # the full lane's round 1, once
-            r1 = f"full_e2e_r1_expert{tail}"
-            assert e2e_top.start(seed, "fulla") == e2e_rounds.learner(1, seed, "full")
-            assert names.index(r1) < names.index(f"fulla_top_c0{tail}")
+        assert e2e_top.start(seed, family) == e2e_top.start(seed, base)
+        if seed not in e2e_top.OTHER_COMMITTED_R1[base]:  # the base lane's round 1, once
+            r1 = f"{base}_e2e_r1_expert{tail}"
+            assert e2e_top.start(seed, family) == e2e_rounds.learner(1, seed, base)
+            assert names.index(r1) < names.index(f"{family}_top_c0{tail}")
         for n in range(last + 1):
-            mine, theirs = by_name[f"fulla_top_c{n}{tail}"], by_name[f"full_top_c{n}{tail}"]
+            mine, theirs = by_name[f"{family}_top_c{n}{tail}"], by_name[f"{base}_top_c{n}{tail}"]
             assert flag in mine["args"] and flag not in theirs["args"]
-            assert all(a in mine["args"] for a in e2e_macro.FAMILY_ARGS["full"])
-            assert _arg(mine, "init_from") == (e2e_top.workdir(n - 1, seed, "fulla") if n
-                                               else e2e_top.start(seed, "full"))
-            assert "fam_r" in _arg(mine, "data.store") or n == 0
-            assert "fcm_r" not in _arg(mine, "data.store")
+            assert all(a in mine["args"] for a in e2e_macro.FAMILY_ARGS[base])
+            assert _arg(mine, "init_from") == (e2e_top.workdir(n - 1, seed, family) if n
+                                               else e2e_top.start(seed, base))
+            assert f"{moving}_r" in _arg(mine, "data.store") or n == 0
+            assert f"{e2e_top.FAMILY_LANES[base][0]}_r" not in _arg(mine, "data.store")
             # the same recipe otherwise
             strip = [a for a in mine["args"] if a != flag and not a.startswith(
                 ("--config.data.store=", "--config.init_from=", "--config.data.top_exempt="))]
             assert strip == [a for a in theirs["args"] if not a.startswith(
                 ("--config.data.store=", "--config.init_from=", "--config.data.top_exempt="))]
-            for lane in ("fam", "fax") if n else ():
+            for lane in (moving, noisy) if n else ():
                 config = dagger_collect.get_config(f"{lane}{n}{tail}")
-                assert config.schedule[0]["learner"] == f"dt:{e2e_top.workdir(n - 1, seed, 'fulla')}"
+                assert config.schedule[0]["learner"] == f"dt:{e2e_top.workdir(n - 1, seed, family)}"
                 assert config.store == f"data/closed_loop/{lane}_r{n}{tail}"
-        [group] = dagger_collect.get_config(f"fas{final}{tail}").schedule
-        assert group["drift_sample"] and group["learner"].endswith(f"fulla_top_c{final - 1}{tail}")
-        rows = by_name[f"eval_fulla_top_c{tail}"]["args"][1].split(",")
-        assert f"FullModel_final_s{seed}=dt:runs/closed_loop/fulla_top_c{final}_ss{tail}#" in ",".join(rows)
-        assert f"FullModel_acc_top_c0_s{seed}=dt:runs/closed_loop/fulla_top_c0{tail}#" in ",".join(rows)
-        theirs = by_name[f"eval_full_top_c{tail}"]["args"][1]
-        assert f"FullModel_top_c{final}_ss_s{seed}=dt:runs/closed_loop/full_top_c{final}_ss{tail}#" in theirs
-        assert "FullModel_final_s" not in theirs
+        [group] = dagger_collect.get_config(f"{drawn}{final}{tail}").schedule
+        assert group["drift_sample"]
+        assert group["learner"].endswith(f"{family}_top_c{final - 1}{tail}")
+        rows = by_name[f"eval_{family}_top_c{tail}"]["args"][1]
+        assert f"{model}_final_s{seed}=dt:runs/closed_loop/{family}_top_c{final}_ss{tail}#" in rows
+        assert f"{model}_acc_top_c0_s{seed}=dt:runs/closed_loop/{family}_top_c0{tail}#" in rows
+        theirs = by_name[f"eval_{base}_top_c{tail}"]["args"][1]
+        assert f"{model}_top_c{final}_ss_s{seed}=dt:runs/closed_loop/{base}_top_c{final}_ss{tail}#" in theirs
+        assert f"{model}_final_s" not in theirs
     seeds = {}  # every collection of the file on race seeds of its own, none the protocol's
     for stage in stages:
         if stage["run"] == "collect":

@@ -43,13 +43,14 @@ and "tcsN[_sS]" ("fcsN[_sS]", "bcsN[_sS]") for the same model with its near-even
 drift_band SAMPLE_BAND: a logit within it of 0 drifts with its probability, the rest as they are),
 "fcmN[_sS]" / "fcxN[_sS]" for its FullModel (full_top_cN), "bcmN[_sS]" / "bcxN[_sS]" for its
 behaviour-cloning control (bc_top_cN), "famN[_sS]" / "faxN[_sS]" / "fasN[_sS]" for its FullModel
-with the acceleration a decision (fulla_top_cN).
+with the acceleration a decision (fulla_top_cN), "bamN[_sS]" / "baxN[_sS]" / "basN[_sS]" for its
+behaviour-cloning control so (bca_top_cN).
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
 b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000;
 tcm: 1_200_000; tcx: 1_300_000; fcm: 1_400_000; fcx: 1_500_000; bcm: 1_600_000;
 bcx: 1_700_000; tcs: 1_800_000; fcs: 1_900_000; bcs: 2_000_000; fam: 2_100_000;
-fax: 2_200_000; fas: 2_300_000)
+fax: 2_200_000; fas: 2_300_000; bam: 2_400_000; bax: 2_500_000; bas: 2_600_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -143,13 +144,14 @@ def _seeded_macro_lanes() -> dict:
                 dict(steer_noise=EXPLORE_NOISE)),
         **{lanes[noise]: (base + 100_000 * noise, lambda n, s, f=family: e2e_top.workdir(n, s, f),
                           E2E_TARGETS, E2E_EPISODES, dict(steer_noise=EXPLORE_NOISE) if noise else {})
-           for family, base in (("full", 1_400_000), ("bc", 1_600_000), ("fulla", 2_100_000))
+           for family, base in (("full", 1_400_000), ("bc", 1_600_000), ("fulla", 2_100_000),
+                                ("bca", 2_400_000))
            for lanes in [e2e_top.FAMILY_LANES[family]] for noise in (0, 1)},
         **{e2e_top.SAMPLE_LANES[family]: (base, lambda n, s, f=family: e2e_top.workdir(n, s, f),
                                           E2E_TARGETS, E2E_EPISODES,
                                           dict(drift_sample=True, drift_band=SAMPLE_BAND))
            for family, base in (("drift", 1_800_000), ("full", 1_900_000), ("bc", 2_000_000),
-                                ("fulla", 2_300_000))},
+                                ("fulla", 2_300_000), ("bca", 2_600_000))},
     }
 
 

@@ -99,7 +99,8 @@ RTG_SCALE = 10.0
 # dagger_collect.py:tcsN; the rs variant's data and scale, and those laps kept beside them).
 # A deterministic DT's own laps show one action per state, so their returns cannot teach it
 # which decision pays; drawn decisions show both, each with its return.
-SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs", "fulla": "fas"}  # drawn-decision lanes
+SAMPLE_LANES = {"drift": "tcs", "full": "fcs", "bc": "bcs", "fulla": "fas",
+                "bca": "bas"}  # each family's drawn-decision lane
 SAMPLE_LANE = SAMPLE_LANES["drift"]
 SS_ROUNDS = {0: (3,), 1: (3,), 2: (3,)}
 # Each seed's rounds that also train ss without the finer scale (drift_top_cN_ds[_sS]: the
@@ -109,7 +110,8 @@ DS_ROUNDS = {0: (3,), 1: (), 2: ()}
 # (session 27: the DriftModel's 580, 580 and 579, each 20/20).
 FINAL_ROUND = 3
 # The other families' rounds (by seed) that train the ss variant too, with OTHER_ROUNDS.
-OTHER_SS_ROUNDS = {family: {0: (3,), 1: (3,), 2: (3,)} for family in ("full", "bc", "fulla")}
+OTHER_SS_ROUNDS = {family: {0: (3,), 1: (3,), 2: (3,)}
+                   for family in ("full", "bc", "fulla", "bca")}
 TOP_FRACTION = e2e_rounds.TOP_FRACTION  # 0.25: 75 of the coach's 300 laps (train split: 60)
 TOP_STEPS = e2e_rounds.TOP_STEPS  # 500
 # The committed round-1 DriftModels (e2e_rounds.py's drift_e2e_r1_expert[_sS]) a seed's round 0
@@ -122,30 +124,32 @@ PICKED = 300  # session 20's pick for the fast laps' step (e2e_rounds.TOP_PICKED
 ADVANTAGE = (80.0, 2.0)  # metres ahead, and steps of temperature (configs/lighthouse/dt.py:drift_aw3)
 # each family's rollouts, without and with steering noise (dagger_collect.py)
 FAMILY_LANES = {"drift": ("tcm", "tcx"), "full": ("fcm", "fcx"), "bc": ("bcm", "bcx"),
-                "fulla": ("fam", "fax")}
+                "fulla": ("fam", "fax"), "bca": ("bam", "bax")}
 LANES = FAMILY_LANES["drift"]
 # The other families' rounds by training seed, in the order they run (the DriftModel's: ROUNDS).
 # The FullModel's seed 0 through round 3, and OTHER_SS_ROUNDS's drawn decisions there: the
 # DriftModel's recipe of session 27.
 # Session 28: its seeds 1 and 2 and the behaviour-cloning control's three seeds through the same
 # lane (their round-1 models trained first by this file: none is committed).
-OTHER_ROUNDS = {"full": {0: 3, 1: 3, 2: 3}, "bc": {0: 3, 1: 3, 2: 3}, "fulla": {0: 3, 1: 3, 2: 3}}
+OTHER_ROUNDS = {family: {0: 3, 1: 3, 2: 3} for family in ("full", "bc", "fulla", "bca")}
 # Session 28: the FullModel's seed 0 through that lane lapped in 590 (FullModel_top_c3_ss_s0,
 # 20/20): its MSE acceleration head, fit to the coach's throttle of 0 or 1, drives at 0.94-0.98
 # of full on 18-40 % of its steps. "fulla" is the same FullModel lane with the acceleration a
 # decision (model.acceleration_threshold: full where the head's output exceeds 1/2, the
-# Bernoulli reading of that head, as the drift's logit > 0), in every round's rollouts and rows.
+# Bernoulli reading of that head, as the drift's logit > 0), in every round's rollouts and rows;
+# "bca" the behaviour-cloning control's lane with it (BC is the FullModel's network).
 ACCELERATION_THRESHOLD = 0.5
 # A family that is another's network with flags added: (that family, the flags). It starts from
 # that family's round-1 model and trains as it does.
-DERIVED = {"fulla": ("full", [f"--config.model.acceleration_threshold={ACCELERATION_THRESHOLD:g}"])}
+_DECIDED = [f"--config.model.acceleration_threshold={ACCELERATION_THRESHOLD:g}"]
+DERIVED = {"fulla": ("full", _DECIDED), "bca": ("bc", _DECIDED)}
 # The rows' stems of a derived family (its final rows take MODEL's <Model>_final_sS); the family
 # it derives from then names its final rows <Model>_top_cN_ss_sS.
-ROW_STEM = {"fulla": "FullModel_acc"}
+ROW_STEM = {"fulla": "FullModel_acc", "bca": "BC_acc"}
 # Their round-1 models in the repository, by seed. The FullModel's seed 0: session 23's retraining
 # of e2e_rounds.py's full_e2e_r1_expert (row FullModel_e2e_r1_expert_s0_again: 601, 20/20).
 OTHER_COMMITTED_R1 = {"full": {0: "results/lighthouse/model_full_e2e_r1"}, "bc": {}}
-MODEL = {**e2e_macro_shipped.ROW, "fulla": "FullModel"}  # each family's rows' model name
+MODEL = {**e2e_macro_shipped.ROW, "fulla": "FullModel", "bca": "BC"}  # each family's rows' model
 COACH_STORES = (paths.HOLD_MACRO, paths.HOLD_START)  # the macro coach's 300 laps
 
 
