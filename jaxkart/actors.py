@@ -110,7 +110,7 @@ class PolicyActor(Actor):
         if self.drift_from:
             self.description["drift_from"] = drift_from
         model_config = getattr(policy, "model_config", None)
-        threshold = 0.0 if model_config is None else model_config.get("acceleration_threshold", 0.0)
+        threshold = 0.0 if model_config is None else model_config.acceleration_threshold
         if threshold:
             self.description["acceleration_threshold"] = float(threshold)
         self._policy = self._own = self._out = None

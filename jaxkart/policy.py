@@ -50,7 +50,7 @@ def outputs_to_action(outputs: dict, model_config, drift_threshold: float = 0.0)
     value.
     """
     predict, fixed = model_config.predict, model_config.fixed_actions
-    threshold = float(model_config.get("acceleration_threshold", 0.0))
+    threshold = float(model_config.acceleration_threshold)
     acceleration = outputs["acceleration"]
     if threshold > 0:
         acceleration = (acceleration > threshold).astype(jnp.float32)

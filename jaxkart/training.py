@@ -498,6 +498,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for name in predict:
         if name not in config.loss.weights:
             raise ConfigError(f"loss.weights has no weight for predicted action {name!r}")
+    threshold = config.model.acceleration_threshold
+    if not 0.0 <= threshold < 1.0 or (threshold and "acceleration" not in predict):
+        raise ConfigError(f"model.acceleration_threshold must be in [0, 1) and needs "
+                          f"'acceleration' in model.predict, not {threshold} with {predict}")
     hidden = config.model.hidden_action_inputs
     if any(name not in ACTION_NAMES for name in hidden):
         raise ConfigError(f"model.hidden_action_inputs must be a tuple of names from "

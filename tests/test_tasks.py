@@ -321,3 +321,14 @@ def test_dt_loss_weights_make_a_weighted_mean_over_the_steps():
     masked = jnp.zeros((2, 3)).at[0, 2].set(5.0).at[0, 0].set(1.0)
     sums, weight = tasks.dt_loss_sums(outputs, {**batch, "loss_weights": masked}, predict)
     assert float(weight) == 1.0
+
+
+def test_an_acceleration_threshold_needs_a_predicted_acceleration_below_one(store):
+    config = tiny_dt_config(store)
+    config.model.acceleration_threshold = 0.5
+    training.validate_config(config)
+    for threshold, predict in ((1.0, ("steer", "acceleration")), (-0.5, ("steer", "acceleration")),
+                               (0.5, ("steer", "drift"))):
+        config.model.acceleration_threshold, config.model.predict = threshold, predict
+        with pytest.raises(training.ConfigError, match="acceleration_threshold must be in"):
+            training.validate_config(config)

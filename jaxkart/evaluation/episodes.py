@@ -175,7 +175,7 @@ def run_job(job: EpisodeJob) -> dict:
             record["drift_sample"] = True
         if spec.drift_band:
             record["drift_band"] = spec.drift_band
-        threshold = float(actor.policy.model_config.get("acceleration_threshold", 0.0))
+        threshold = float(actor.policy.model_config.acceleration_threshold)
         if threshold:
             record["acceleration_threshold"] = threshold
     if spec.hold_steps:  # a DT's drift macro, or coach_macro's
