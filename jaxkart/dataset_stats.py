@@ -7,7 +7,9 @@
 One row per (store, controller, drift, noise level): episodes, how many finished, steps of the
 finished ones (median, best = fewest, worst), returns (median, best), rescues, and the kart's
 top speed (each episode's highest |velocity|: the median and the highest over the episodes;
-above the difficulty's top speed only with a boost, such as a held drift's skid bonus). The same
+above the difficulty's top speed only with a boost, such as a held drift's skid bonus), and the
+throttle (the executed acceleration: its mean over every step, and the share of steps below
+full, under 0.99: a coach lifts to 0 in sharp turns, an MSE head drives at 0.9-0.99). The same
 numbers for a whole store are in its last row: the "coach episodes in the dataset" that a
 controller trained on it is compared with. `--by KEY[:WIDTH]` splits each setting further by
 an episode's meta.json field (numbers binned WIDTH wide: hold_steps:5 puts 0-4, 5-9, ... apart),
@@ -56,7 +58,10 @@ def store_rows(store_dir: str, by: tuple[str, int] | None = None) -> list[dict]:
     groups = defaultdict(list)
     for episode in episode_store.EpisodeStore(store_dir):
         m = episode.meta
-        m = dict(m, max_speed=float(np.linalg.norm(episode.array("velocity"), axis=-1).max()))
+        throttle = episode.array("actions")[:, 1]
+        m = dict(m, max_speed=float(np.linalg.norm(episode.array("velocity"), axis=-1).max()),
+                 throttle_sum=float(throttle.sum()), below_full=int((throttle < 0.99).sum()),
+                 action_steps=len(throttle))
         key = (m.get("controller"), m.get("drift"), m.get("noise_level"))
         groups[key + ((_bin(m.get(by[0]), by[1]),) if by else ())].append(m)
     rows = [_row(store_dir, key, metas, by) for key, metas in
@@ -81,6 +86,7 @@ def _row(store_dir, key, metas, by=None) -> dict:
     steps = [int(m["steps"]) for m in finished]
     returns = [float(m["return"]) for m in metas]
     speeds = [m["max_speed"] for m in metas]
+    steps_all = sum(m["action_steps"] for m in metas)
     return {"store": store_dir, "controller": controller, "drift": drift, "noise_level": noise,
             "episodes": len(metas), "finished": len(finished),
             "steps_median": statistics.median(steps) if steps else None,
@@ -91,6 +97,8 @@ def _row(store_dir, key, metas, by=None) -> dict:
             "rescues": sum(int(m.get("rescues", 0)) for m in metas),
             "max_speed_median": statistics.median(speeds) if speeds else None,
             "max_speed_max": max(speeds) if speeds else None,
+            "throttle_mean": sum(m["throttle_sum"] for m in metas) / steps_all if steps_all else None,
+            "below_full": sum(m["below_full"] for m in metas) / steps_all if steps_all else None,
             **({by[0]: key[3]} if by else {})}
 
 
@@ -153,14 +161,17 @@ def markdown(rows: list[dict], by: str | None = None) -> str:
 
     keys = ["store", "controller", "drift", "noise_level", *([by] if by else []), "episodes",
             "finished", "steps_median", "steps_best", "steps_worst", "return_median",
-            "return_best", "rescues", "max_speed_median", "max_speed_max"]
+            "return_best", "rescues", "max_speed_median", "max_speed_max", "throttle_mean",
+            "below_full"]
     titles = {"noise_level": "noise", "steps_median": "steps median", "steps_best": "steps best",
               "steps_worst": "steps worst", "return_median": "return median",
               "return_best": "return best", "max_speed_median": "top speed median (m/s)",
-              "max_speed_max": "top speed max (m/s)"}
+              "max_speed_max": "top speed max (m/s)", "throttle_mean": "throttle mean",
+              "below_full": "steps below full throttle"}
     lines = ["| " + " | ".join(titles.get(k, k) for k in keys) + " |", "|---" * len(keys) + "|"]
     for r in rows:
-        lines.append("| " + " | ".join(fmt(r[k]) for k in keys) + " |")
+        lines.append("| " + " | ".join(fmt(r[k], 3 if k in ("throttle_mean", "below_full") else 1)
+                                       for k in keys) + " |")
     return "\n".join(lines)
 
 

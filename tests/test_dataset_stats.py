@@ -19,6 +19,11 @@ def test_rows_count_episodes_and_report_the_top_speed(synthetic_store):
     table = dataset_stats.markdown(rows)
     assert "top speed max (m/s)" in table and f"{max(speeds):.1f}" in table
     assert table.splitlines()[1].count("|---") == len(table.splitlines()[0].split("|")) - 2
+    throttle = np.concatenate([ep.array("actions")[:, 1]
+                               for ep in episode_store.EpisodeStore(synthetic_store)])
+    assert np.isclose(whole["throttle_mean"], throttle.mean())
+    assert np.isclose(whole["below_full"], (throttle < 0.99).mean())
+    assert "steps below full throttle" in table and f"{throttle.mean():.3f}" in table
 
 
 def test_cli_refuses_a_missing_store(tmp_path, capsys):
