@@ -345,6 +345,11 @@ def _quiet_failed_read() -> None:
     if not getattr(sys.unraisablehook, "_jaxkart", False):
         sys.unraisablehook = _unless_closed_loop(sys.unraisablehook, lambda a: a.exc_value)
         threading.excepthook = _unless_closed_loop(threading.excepthook, lambda a: a.exc_value)
+    # A read's completion callback run from the array store's own thread: its "Event loop is
+    # closed" (asyncio's call_soon_threadsafe) goes to sys.excepthook, a bare traceback
+    # (seen once beside a training, session 28).
+    if not getattr(sys.excepthook, "_jaxkart", False):
+        sys.excepthook = _excepthook_unless_closed_loop(sys.excepthook)
     gc.collect()
 
 
@@ -362,6 +367,15 @@ def _unless_closed_loop(hook, value_of):
         if getattr(getattr(args, "object", None), "__name__", "") in _ABANDONED_READS:
             return
         hook(args)
+    quiet._jaxkart = True
+    return quiet
+
+
+def _excepthook_unless_closed_loop(hook):
+    """sys.excepthook `hook`, silent for an abandoned read's "Event loop is closed"."""
+    def quiet(kind, value, tb):
+        if not _is_closed_loop(value):
+            hook(kind, value, tb)
     quiet._jaxkart = True
     return quiet
 

@@ -371,6 +371,9 @@ for callback in (closed, other):
     future = concurrent.futures.Future()
     future.add_done_callback(callback)
     future.set_result(None)
+# a C-level callback's error goes to sys.excepthook (PyErr_Print): the same two
+for error in (RuntimeError("Event loop is closed"), KeyError("a real key")):
+    sys.excepthook(type(error), error, None)
 """
 
 
@@ -383,6 +386,7 @@ def test_an_abandoned_reads_closed_loop_in_a_future_callback_stays_off_stderr():
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Event loop is closed" not in proc.stderr, proc.stderr
     assert "ValueError: a real error" in proc.stderr, proc.stderr
+    assert "KeyError: 'a real key'" in proc.stderr, proc.stderr
 
 
 def test_a_checkpoint_of_another_model_is_refused_in_one_line_not_moved_aside(
