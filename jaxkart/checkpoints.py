@@ -349,7 +349,7 @@ def _quiet_failed_read() -> None:
     # closed" (asyncio's call_soon_threadsafe) goes to sys.excepthook, a bare traceback
     # (seen once beside a training, session 28).
     if not getattr(sys.excepthook, "_jaxkart", False):
-        sys.excepthook = _excepthook_unless_closed_loop(sys.excepthook)
+        sys.excepthook = _unless_closed_loop(sys.excepthook, lambda kind, value, tb: value)
     gc.collect()
 
 
@@ -361,21 +361,12 @@ _ABANDONED_READS = ("_read_array_index_and_device_put",)
 def _unless_closed_loop(hook, value_of):
     """`hook`, silent for the RuntimeError("Event loop is closed") of an abandoned read, and for
     the error an abandoned read coroutine raises when it is finalised."""
-    def quiet(args):
-        if _is_closed_loop(value_of(args)):
+    def quiet(*args):  # one hook-args object, or sys.excepthook's (type, value, traceback)
+        if _is_closed_loop(value_of(*args)):
             return
-        if getattr(getattr(args, "object", None), "__name__", "") in _ABANDONED_READS:
+        if getattr(getattr(args[0], "object", None), "__name__", "") in _ABANDONED_READS:
             return
-        hook(args)
-    quiet._jaxkart = True
-    return quiet
-
-
-def _excepthook_unless_closed_loop(hook):
-    """sys.excepthook `hook`, silent for an abandoned read's "Event loop is closed"."""
-    def quiet(kind, value, tb):
-        if not _is_closed_loop(value):
-            hook(kind, value, tb)
+        hook(*args)
     quiet._jaxkart = True
     return quiet
 

@@ -175,9 +175,8 @@ def run_job(job: EpisodeJob) -> dict:
             record["drift_sample"] = True
         if spec.drift_band:
             record["drift_band"] = spec.drift_band
-        threshold = float(actor.policy.model_config.acceleration_threshold)
-        if threshold:
-            record["acceleration_threshold"] = threshold
+        if "acceleration_threshold" in actor.describe():  # the actor's, from its model config
+            record["acceleration_threshold"] = actor.describe()["acceleration_threshold"]
     if spec.hold_steps:  # a DT's drift macro, or coach_macro's
         record.update(hold_steps=spec.hold_steps, cooldown_steps=spec.cooldown_steps,
                       drift_holds=actor.describe()["drift_holds"])
