@@ -21,7 +21,7 @@ EXPERIMENTS = ["configs/lighthouse/closed_loop.py", "configs/lighthouse/planner_
                "configs/lighthouse/dt_online.py", "configs/lighthouse/dt_explore.py",
                "configs/lighthouse/nodrift_explore.py", "configs/lighthouse/drift_hold.py",
                "configs/lighthouse/drift_macro.py", "configs/lighthouse/final.py",
-               "configs/lighthouse/paper.py"]
+               "configs/lighthouse/paper.py", "configs/lighthouse/nodrift_top.py"]
 
 
 def load_config(spec: str):
@@ -362,6 +362,18 @@ def test_the_end_to_end_rounds_continue_from_the_round_before_on_its_own_laps():
         dagger_collect.get_config("e2m0")
 
 
+def _trained_config(stage):
+    """A training stage's config as train.py parses it: its file, then its --config.* flags."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    argv = ["train.py", f"--config={ROOT / stage['config']}", *stage["args"]]
+    values = flags.FlagValues()
+    config_flags.DEFINE_config_file("config", flag_values=values, sys_argv=argv)
+    values(argv)
+    return values.config
+
+
 def _arg(stage, field):
     """The value of a training stage's --config.FIELD= flag (exactly one)."""
     [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
@@ -578,6 +590,65 @@ def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_mode
                     wanted.append((f"{model}_top_c{n}_ss_s{seed}", ss["workdir"]))
             assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in wanted]
             assert all(f"dt:{w[1]}#" in r for w, r in zip(wanted, rows[4:], strict=True))
+
+
+def test_the_nodrift_lane_runs_the_final_recipe_steer_only_with_the_no_drift_coach():
+    """nodrift_top.py: the DriftModel's final recipe for the NoDriftModel. Every training
+    learns steer alone from the one before, on the no-drift coach's laps and its own rollouts
+    (kept whatever their return); the no-drift coach labels every rollout, whose race seeds
+    are its own; the rows name the final round NoDriftModel_final_sS."""
+    from configs.lighthouse import dagger_collect, e2e_top, nodrift_top
+
+    stages = experiment.load_stages(ROOT / "configs/lighthouse/nodrift_top.py")
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    assert len(names) == len(by_name) and names[0] == "collect_nodrift"
+    seeds = {}
+    for stage in [*stages, *e2e_top.stages()]:
+        if stage["run"] == "collect":
+            for spec in collect.expand_schedule(load_config(stage["config"])):
+                assert seeds.setdefault(spec.seed, stage["name"]) == stage["name"], spec.seed
+    assert not set(seeds) & set(range(1234, 1254))
+    for seed in nodrift_top.SEEDS:
+        tail = f"_s{seed}" if seed else ""
+        chain = [f"nodrift_e2e_shipped{tail}", f"nodrift_e2e_r1_expert{tail}",
+                 *(f"nodrift_top_c{n}{tail}" for n in range(nodrift_top.ROUNDS + 1))]
+        starts = [nodrift_top.INIT, *(by_name[c]["workdir"] for c in chain[:-1])]
+        for n, (name, start) in enumerate(zip(chain, starts, strict=True)):
+            train = by_name[name]
+            config = _trained_config(train)
+            assert config.model.predict == ("steer",)
+            assert config.model.fixed_actions["drift"] == 0 and config.model.fixed_actions[
+                "acceleration"] == 1
+            assert config.init_from == start and not config.model.frozen_encoder
+            assert config.model.context_length == 60 and config.data.action_labels == "expert_steer"
+            stores = config.data.store.split(",")
+            assert stores[0] == "data/lighthouse_nodrift"
+            top = n - 2  # the top rounds: the coach's best quarter, every rollout kept
+            mine = nodrift_top.rollouts(nodrift_top.TOP_LANES, range(1, top + 1), seed)
+            if top >= 0:
+                assert config.data.top_fraction == nodrift_top.TOP_FRACTION
+                assert stores[1:] == mine and config.data.top_exempt == ",".join(mine)
+            elif n == 1:
+                assert stores[1:] == nodrift_top.rollouts(nodrift_top.ROUND1_LANES, (1,), seed)
+            else:
+                assert stores == ["data/lighthouse_nodrift"]
+            for lane in (nodrift_top.ROUND1_LANES if n == 1 else nodrift_top.TOP_LANES
+                         if top >= 1 else ()):
+                r = 1 if n == 1 else top
+                [group] = dagger_collect.get_config(f"{lane}{r}{tail}").schedule
+                assert group["learner"] == f"dt:{starts[n]}" and group["beta"] == 0
+                assert group["drift"] is False and group["hold_steps"] == 0
+                assert ("steer_noise" in group) == lane.endswith("x")
+                assert names.index(f"collect_{lane}_r{r}{tail}") < names.index(name)
+        rows = by_name[f"eval_nodrift_top{tail}"]["args"][1].split(",")
+        assert rows[:3] == ["coach", "coach_drift", "ai"]
+        assert rows[-1] == (f"NoDriftModel_final_s{seed}=dt:{by_name[chain[-1]]['workdir']}"
+                            f"#target={nodrift_top.PICKED:g}")
+        assert [r.split("=", 1)[0] for r in rows[3:-1]] == [
+            f"NoDriftModel_e2e_shipped_s{seed}", f"NoDriftModel_e2e_r1_expert_s{seed}",
+            *(f"NoDriftModel_top_c{n}_s{seed}" for n in range(nodrift_top.ROUNDS))]
+    with pytest.raises(ValueError, match="N >= 1"):
+        dagger_collect.get_config("ncm0")
 
 
 def test_the_macro_recipes_train_each_family_and_seed_alike():
