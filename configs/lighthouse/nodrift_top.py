@@ -25,6 +25,10 @@ Then each seed's rows on the protocol (the closed-loop lane's evaluation, beside
 the AI): NoDriftModel_e2e_shipped_sS, NoDriftModel_e2e_r1_expert_sS, NoDriftModel_top_cN_sS,
 round ROUNDS as NoDriftModel_final_sS, all at PICKED. With no drift there is no decision to
 draw, so e2e_top.py's drawn-decision (ss) round has no counterpart here.
+
+Session 29 (docs/closed_loop.md), seed 0 on the protocol: round 0 607 (20/20, faster than the
+no-drift coach's 609 on 14 runs, tied on 6), round 1 609 (the coach's steer as every target
+makes it the coach again: slower than round 0 on 17 of 20 runs), top round 0 608 (20/20, 14/5/1).
 """
 
 from configs.lighthouse import dagger_collect, e2e_rounds, e2e_top, paths
