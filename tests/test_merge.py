@@ -90,6 +90,33 @@ def test_a_merge_into_one_of_its_inputs_keeps_its_rows(two):
                                               "New_s2"]
 
 
+def test_a_merged_report_merges_again_with_rows_of_no_machine(two):
+    """Rows from evaluations that did not record a machine come back from runs.csv with an
+    empty cell; the merged report with them merges again (session 29 found it did not)."""
+    tmp_path, coaches, old, new = two
+    unrecorded = {k: [dict(r, machine=None) for r in v] for k, v in old.items()}
+    _evaluation(tmp_path / "u", {**coaches, **unrecorded})
+    merge.merge([tmp_path / "u", tmp_path / "b"], tmp_path / "u")
+    merge.merge([tmp_path / "u", tmp_path / "b"], tmp_path / "u")  # again: nothing new, no error
+    merged = json.loads((tmp_path / "u" / "summary.json").read_text())
+    assert merged["machines"] == ["m1", "unrecorded"]
+    assert [r["controller"] for r in merged["table"]] == [
+        "coach", "coach_drift", "Old_s0", "New_s1", "New_s2"]
+
+
+def test_a_merge_that_fails_while_writing_leaves_its_output_as_it_was(two, monkeypatch):
+    tmp_path, *_ = two
+    before = {p.name: p.read_bytes() for p in (tmp_path / "a").iterdir()}
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the plot failed")
+    monkeypatch.setattr(report, "plot_bars", broken)
+    with pytest.raises(RuntimeError, match="the plot failed"):
+        merge.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "a")
+    assert {p.name: p.read_bytes() for p in (tmp_path / "a").iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]  # no staging left behind
+
+
 def test_shared_rows_that_played_differently_are_refused(two):
     tmp_path, coaches, old, new = two
     changed = {k: [dict(r) for r in v] for k, v in coaches.items()}

@@ -25,6 +25,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -141,17 +143,34 @@ def merge(inputs, out, renames: dict | None = None) -> dict:
             (unperturbed if record["run"] == UNPERTURBED else records).append(record)
     fields = dict(protocol)
     fields.pop("format_version", None)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    summary = write_results(out, records, unperturbed, Protocol(**fields), runs,
-                            controllers=specs)
+    # Every file is written to a staging directory first, then moved into `out` one by one:
+    # a failure while writing (out may be one of the inputs) leaves `out` as it was.
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    staging = out.parent / f".{out.name}.merge.{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        summary = _write_merged(staging, records, unperturbed, Protocol(**fields), runs, specs,
+                                reports, shared, renames)
+        for path in sorted(staging.iterdir()):
+            os.replace(path, out / path.name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return summary
+
+
+def _write_merged(out: Path, records, unperturbed, protocol: Protocol, runs: int, specs,
+                  reports, shared, renames) -> dict:
+    out.mkdir(parents=True)
+    summary = write_results(out, records, unperturbed, protocol, runs, controllers=specs)
     summary["merged_from"] = [str(p) for p, _, _ in reports]
     summary["markdown"] += (
         f"\nMerged from {', '.join(summary['merged_from'])} (`python -m jaxkart.evaluation.merge`):"
         f" the rows they share ({', '.join(sorted(shared)) or 'none'}) played alike, run for run.\n"
         + (f"Renamed: {', '.join(f'{a} -> {b}' for a, b in renames.items())}.\n" if renames
            else ""))
-    fileio.write_text(Path(out) / "results.md", summary["markdown"])
-    fileio.write_json(Path(out) / "summary.json", summary)
+    fileio.write_text(out / "results.md", summary["markdown"])
+    fileio.write_json(out / "summary.json", summary)
     return summary
 
 

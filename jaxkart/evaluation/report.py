@@ -298,9 +298,10 @@ def write_results(out, run_records, unperturbed, protocol: Protocol, runs: int,
     out = Path(out)
     rows = summarize(run_records)
     pairs = paired(run_records)
+    # a run read back from a runs.csv whose machine cell is empty has machine None
+    machines = sorted({r.get("machine") or "unrecorded" for r in list(run_records) + unperturbed})
     write_runs_csv(out / "runs.csv", list(run_records) + [
         r for r in unperturbed if r.get("run") == UNPERTURBED])
-    machines = sorted({r.get("machine", "unrecorded") for r in list(run_records) + unperturbed})
     markdown = write_markdown(out / "results.md", rows, unperturbed, protocol, runs, pairs,
                               machines)
     plot_bars(rows, "steps", out / "median_steps.png", "steps (lower is faster)",
