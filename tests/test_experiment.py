@@ -369,8 +369,10 @@ def _trained_config(stage):
 
     argv = ["train.py", f"--config={ROOT / stage['config']}", *stage["args"]]
     values = flags.FlagValues()
-    config_flags.DEFINE_config_file("config", flag_values=values, sys_argv=argv)
-    values(argv)
+    with pytest.MonkeyPatch.context() as patch:  # its overrides are read from sys.argv, as there
+        patch.setattr(sys, "argv", argv)
+        config_flags.DEFINE_config_file("config", flag_values=values)
+        values(argv)
     return values.config
 
 

@@ -56,12 +56,18 @@ FAMILY_ARGS = {
 }
 
 
+def recipe_args(seed: int, steps: int = STEPS) -> list[str]:
+    """The end-to-end recipe's flags for a training seed (after volume.END_TO_END): its steps,
+    evaluation and checkpoint intervals, the best tenth by return three times, the seeds."""
+    return [f"--config.train.steps={steps}", "--config.train.eval_every=250",
+            "--config.train.checkpoint_every=100", "--config.data.upweight_fraction=0.1",
+            "--config.data.upweight=3", f"--config.seed={seed}",
+            f"--config.data.shuffle_seed={seed}"]
+
+
 def train(seed: int, r: str = R, init: str = INIT, family: str = "drift") -> dict:
     return volume.train(
-        workdir(seed, r).rsplit("/", 1)[-1], *volume.END_TO_END,
-        f"--config.train.steps={STEPS}", "--config.train.eval_every=250",
-        "--config.train.checkpoint_every=100", "--config.data.upweight_fraction=0.1",
-        "--config.data.upweight=3", f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}",
+        workdir(seed, r).rsplit("/", 1)[-1], *volume.END_TO_END, *recipe_args(seed),
         *FAMILY_ARGS[family],
         workdir=workdir(seed, r), store=f"{paths.HOLD_MACRO},{paths.HOLD_START}", init_from=init)
 

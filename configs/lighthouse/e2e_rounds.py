@@ -118,11 +118,8 @@ def train(n: int, seed: int = 0, labels: str = "executed", family: str = "drift"
                                                                                    family)
     label_args = [f"--config.data.action_labels={LABELS[labels]}"] if LABELS[labels] else []
     return volume.train(
-        r.rsplit("/", 1)[-1], *volume.END_TO_END, f"--config.train.steps={ROUND_STEPS}",
-        "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-        "--config.data.upweight_fraction=0.1", "--config.data.upweight=3",
-        f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}", *label_args,
-        *e2e_macro.FAMILY_ARGS[family],
+        r.rsplit("/", 1)[-1], *volume.END_TO_END, *e2e_macro.recipe_args(seed, ROUND_STEPS),
+        *label_args, *e2e_macro.FAMILY_ARGS[family],
         workdir=r, store=stores(n, seed, labels, family), init_from=start)
 
 

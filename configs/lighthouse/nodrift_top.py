@@ -31,13 +31,13 @@ no-drift coach's 609 on 14 runs, tied on 6), round 1 609 (the coach's steer as e
 makes it the coach again: slower than round 0 on 17 of 20 runs), top round 0 608 (20/20, 14/5/1).
 """
 
-from configs.lighthouse import dagger_collect, e2e_rounds, e2e_top, paths
+from configs.lighthouse import dagger_collect, e2e_macro, e2e_rounds, e2e_top, paths
 from configs.lighthouse import stages as s
 from configs.tracks import multitrack, volume
 
 SEEDS = (0, 1, 2)
 ROUNDS = 3  # top rounds after round 0, as the DriftModel's final recipe
-ROUND0_STEPS = 1000  # e2e_macro.STEPS
+ROUND0_STEPS = e2e_macro.STEPS  # 1000
 ROUND_STEPS = e2e_rounds.ROUND_STEPS  # 500
 TOP_STEPS = e2e_top.TOP_STEPS  # 500
 TOP_FRACTION = e2e_top.TOP_FRACTION  # 0.25: 30 of the coach's 120 training laps
@@ -75,11 +75,8 @@ def rollouts(lanes, rounds, seed: int = 0) -> list[str]:
 
 def _train(r: str, seed: int, steps: int, store: list[str], init_from: str, *extra: str) -> dict:
     return volume.train(
-        r.rsplit("/", 1)[-1], *volume.END_TO_END, f"--config.train.steps={steps}",
-        "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-        "--config.data.upweight_fraction=0.1", "--config.data.upweight=3",
-        f"--config.seed={seed}", f"--config.data.shuffle_seed={seed}", *FAMILY_ARGS, *extra,
-        workdir=r, store=",".join(store), init_from=init_from)
+        r.rsplit("/", 1)[-1], *volume.END_TO_END, *e2e_macro.recipe_args(seed, steps),
+        *FAMILY_ARGS, *extra, workdir=r, store=",".join(store), init_from=init_from)
 
 
 def train_e2e(n: int, seed: int = 0) -> dict:
@@ -99,10 +96,6 @@ def train(n: int, seed: int = 0) -> dict:
                   f"--config.data.top_fraction={TOP_FRACTION}", *exempt)
 
 
-def _collections(lanes, n: int, seed: int) -> list[dict]:
-    return e2e_rounds._collections(lanes, n, seed)
-
-
 def row(name: str, r: str) -> str:
     return f"{name}=dt:{r}#target={PICKED:g}"
 
@@ -118,10 +111,10 @@ def rows(seed: int) -> list[str]:
 
 def lane(seed: int) -> list[dict]:
     """One training seed's stages, from the coach's data to its protocol rows."""
-    out = [train_e2e(0, seed), *_collections(ROUND1_LANES, 1, seed), train_e2e(1, seed),
+    out = [train_e2e(0, seed), *e2e_rounds._collections(ROUND1_LANES, 1, seed), train_e2e(1, seed),
            train(0, seed)]
     for n in range(1, ROUNDS + 1):
-        out += [*_collections(TOP_LANES, n, seed), train(n, seed)]
+        out += [*e2e_rounds._collections(TOP_LANES, n, seed), train(n, seed)]
     return out + [s.evaluation(f"eval_nodrift_top{_suffix(seed)}", rows(seed))]
 
 
