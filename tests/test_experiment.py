@@ -594,6 +594,73 @@ def test_the_other_families_run_the_fast_laps_rounds_from_their_own_round_1_mode
             assert all(f"dt:{w[1]}#" in r for w, r in zip(wanted, rows[4:], strict=True))
 
 
+def test_session_32s_fullmodel_variants_change_one_thing_each_of_the_final_round():
+    """e2e_top.py's dl, dm and s60 variants of the FullModel's final round: the ss training with
+    the coach's drift decisions as labels (dl), from the DriftModel's final model of that seed
+    (dm), or with a second batch of drawn-decision laps (s60), everything else as the ss
+    training; after the data they need; evaluations of their rows beside the coaches."""
+    from configs.lighthouse import dagger_collect, e2e_top
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_top.py")
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    assert len(names) == len(by_name)
+    n = e2e_top.FINAL_ROUND
+    wanted = []
+    for seed in (0, 1, 2):
+        tail = f"_s{seed}" if seed else ""
+        ss = by_name[f"fulla_top_c{n}_ss{tail}"]
+        dl, dm = by_name[f"fulla_top_c{n}_dl{tail}"], by_name[f"fulla_top_c{n}_dm{tail}"]
+        assert len({ss["workdir"], dl["workdir"], dm["workdir"]}) == 3
+        assert _arg(ss, "data.action_labels") == "expert_steer"
+        assert _arg(dl, "data.action_labels") == "expert_steer_drift"
+        assert sorted(a for a in dl["args"] if "action_labels" not in a) == sorted(
+            a for a in ss["args"] if "action_labels" not in a)
+        assert _arg(dm, "init_from") == e2e_top.ss_workdir(n, seed) != _arg(ss, "init_from")
+        assert _arg(dm, "init_from") == f"runs/closed_loop/drift_top_c{n}_ss{tail}"
+        assert sorted(a for a in dm["args"] if "init_from" not in a) == sorted(
+            a for a in ss["args"] if "init_from" not in a)
+        config = _trained_config(dm)  # a FullModel: the throttle is learnt, as a decision
+        assert tuple(config.model.predict) == ("steer", "acceleration", "drift")
+        assert config.model.acceleration_threshold == 0.5
+        for variant in (dl, dm):  # after the drawn-decision laps they train on, and the start
+            assert names.index(f"collect_fas_r{n}{tail}") < names.index(variant["name"])
+            assert names.index(f"drift_top_c{n}_ss{tail}") < names.index(variant["name"])
+        wanted += [(f"FullModel_acc_top_c{n}_dl_s{seed}", dl["workdir"])]
+    wanted += [(f"FullModel_acc_top_c{n}_dm_s{seed}", e2e_top.dm_workdir(seed)) for seed in (0, 1, 2)]
+    evaluation = by_name["eval_session32"]
+    rows = evaluation["args"][1].split(",")
+    assert rows[:4] == ["coach", "coach_drift", "ai", "coach_macro"]
+    assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in wanted]
+    assert all(r.split("=", 1)[1].startswith(f"dt:{w[1]}#target=300#hold=16")
+               for w, r in zip(wanted, rows[4:], strict=True))
+    assert all(names.index(by_name[f"fulla_top_c{n}_{v}{t}"]["name"]) < names.index("eval_session32")
+               for v in ("dl", "dm") for t in ("", "_s1", "_s2"))
+    # s60: train_ss with a second batch of 30 drawn-decision laps (other race seeds) beside it
+    rows = by_name["eval_session32_drawn"]["args"][1].split(",")
+    assert rows[:4] == ["coach", "coach_drift", "ai", "coach_macro"]
+    seeds = {}
+    for seed in (0, 1, 2):
+        tail = f"_s{seed}" if seed else ""
+        ss, s60 = by_name[f"fulla_top_c{n}_ss{tail}"], by_name[f"fulla_top_c{n}_s60{tail}"]
+        more = f"data/closed_loop/fat_r{n}{tail}"
+        assert _arg(s60, "data.store").split(",") == [*_arg(ss, "data.store").split(","), more]
+        assert _arg(s60, "data.top_exempt").split(",") == [*_arg(ss, "data.top_exempt").split(","),
+                                                           more]
+        assert sorted(a for a in s60["args"] if "data.store" not in a and "top_exempt" not in a) == \
+            sorted(a for a in ss["args"] if "data.store" not in a and "top_exempt" not in a)
+        assert names.index(f"collect_fat_r{n}{tail}") < names.index(s60["name"]) < names.index(
+            "eval_session32_drawn")
+        drawn, again = (dagger_collect.get_config(f"{lane}{n}{tail}") for lane in ("fas", "fat"))
+        assert again.store == more != drawn.store
+        assert again.schedule == drawn.schedule  # the same driver, other race seeds
+        for config in (drawn, again):
+            for spec in collect.expand_schedule(config):
+                assert seeds.setdefault(spec.seed, config.store) == config.store, spec.seed
+        assert rows[4 + seed].startswith(f"FullModel_acc_top_c{n}_s60_s{seed}="
+                                         f"dt:{s60['workdir']}#target=300#hold=16")
+    assert len(rows) == 7 and not set(seeds) & set(range(1234, 1254))
+
+
 def test_the_nodrift_lane_runs_the_final_recipe_steer_only_with_the_no_drift_coach():
     """nodrift_top.py: the DriftModel's final recipe for the NoDriftModel. Every training
     learns steer alone from the one before, on the no-drift coach's laps and its own rollouts

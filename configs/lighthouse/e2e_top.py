@@ -304,6 +304,112 @@ def ss_workdir(n: int, seed: int = 0, family: str = "drift") -> str:
     return f"{paths.CLOSED}/{family}_top_c{n}_ss{_suffix(seed)}"
 
 
+# Session 32: each family's rounds (by seed) that also train the ss variant with the coach's
+# drift decisions as labels (<family>_top_cN_dl[_sS]: data.action_labels=expert_steer_drift, the
+# same start and data, no new collection). Session 31 found the FullModel's slow line to be one
+# skipped drift at about 155 m that the coach's labels start at 160-180 m in 40-60 % of its
+# round-3 laps; expert_steer keeps the learner's own drift decision, so DAgger never labels it.
+DRIFT_LABEL_ROUNDS = {"fulla": {0: (3,), 1: (3,), 2: (3,)}}
+DRIFT_LABELS = "expert_steer_drift"
+
+
+def train_dl(n: int, seed: int = 0, family: str = "fulla") -> dict:
+    """train_ss's round n with the coach's drift decisions as the drift labels too."""
+    base = train_ss(n, seed, family)
+    r = dl_workdir(n, seed, family)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[*(a for a in base["args"] if not a.startswith("--config.data.action_labels=")),
+                      f"--config.data.action_labels={DRIFT_LABELS}"])
+
+
+def dl_workdir(n: int, seed: int = 0, family: str = "fulla") -> str:
+    return f"{paths.CLOSED}/{family}_top_c{n}_dl{_suffix(seed)}"
+
+
+# Session 32: the seeds whose FullModel round 3 (fulla) also trains from the DriftModel's final
+# model of that seed instead of its own round 2 (fulla_top_c3_dm[_sS]: train_ss's data and
+# flags, init_from drift_top_c3_ss[_sS]). The two networks are the same, their action head
+# always four wide: the DriftModel's acceleration output never had a loss and its acceleration
+# input was always 1, so the throttle is learnt new, on the lane's data, from a model that takes
+# the fast line on 13-15 of 20 laps where the FullModel's takes it on 6-8.
+DRIFT_START_SEEDS = (0, 1, 2)
+
+
+def train_dm(seed: int = 0) -> dict:
+    """The FullModel's FINAL_ROUND (train_ss, family fulla) from DriftModel_final_sS's model."""
+    base = train_ss(FINAL_ROUND, seed, "fulla")
+    r = dm_workdir(seed)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[*(a for a in base["args"] if not a.startswith("--config.init_from=")),
+                      f"--config.init_from={ss_workdir(FINAL_ROUND, seed)}"])
+
+
+def dm_workdir(seed: int = 0) -> str:
+    return f"{paths.CLOSED}/fulla_top_c{FINAL_ROUND}_dm{_suffix(seed)}"
+
+
+# Session 32: each family's seeds whose FINAL_ROUND also trains on a second batch of 30
+# drawn-decision laps (MORE_SAMPLE_LANES's, by the same round-2 model, other race seeds):
+# <family>_top_cN_s60[_sS], train_ss with 60 drawn laps instead of 30. The drawn laps that take
+# the fast line return more, so they are among the laps data.upweight counts three times.
+MORE_SAMPLE_LANES = {"fulla": "fat"}
+MORE_DRAWN_SEEDS = {"fulla": (0, 1, 2)}
+
+
+def more_sampled(n: int, seed: int = 0, family: str = "fulla") -> str:
+    """Round n's second batch of drawn-decision rollouts."""
+    return f"{paths.DAGGER_DATA}/{MORE_SAMPLE_LANES[family]}_r{n}{_suffix(seed)}"
+
+
+def train_s60(seed: int = 0, family: str = "fulla") -> dict:
+    """train_ss's FINAL_ROUND with the second batch of drawn laps beside the first."""
+    n = FINAL_ROUND
+    mine = [*rollouts(n, seed, family), sampled(n, seed, family), more_sampled(n, seed, family)]
+    base = train_ss(n, seed, family)
+    r = s60_workdir(seed, family)
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[*(a for a in base["args"] if not a.startswith(
+                    ("--config.data.store=", "--config.data.top_exempt="))),
+                      f"--config.data.store={','.join([*COACH_STORES, *mine])}",
+                      f"--config.data.top_exempt={','.join(mine)}"])
+
+
+def s60_workdir(seed: int = 0, family: str = "fulla") -> str:
+    return f"{paths.CLOSED}/{family}_top_c{FINAL_ROUND}_s60{_suffix(seed)}"
+
+
+def _more_drawn_lane() -> list[dict]:
+    """MORE_DRAWN_SEEDS's collections and trainings, then one evaluation of their rows
+    (<stem>_top_cN_s60_sS) beside the coaches."""
+    out, rows = [], []
+    for family, seeds in MORE_DRAWN_SEEDS.items():
+        stem = ROW_STEM.get(family, MODEL[family])
+        for seed in seeds:
+            out += e2e_rounds._collections((MORE_SAMPLE_LANES[family],), FINAL_ROUND, seed)
+            out.append(train_s60(seed, family))
+            rows += row(FINAL_ROUND, seed, name=stem + "_top_c{n}_s60_s{seed}",
+                        r=s60_workdir(seed, family))
+    return out + [s.evaluation("eval_session32_drawn", ["coach_macro", *rows])] if out else []
+
+
+def _session32_lane() -> list[dict]:
+    """DRIFT_LABEL_ROUNDS's and DRIFT_START_SEEDS's trainings, then one evaluation of their rows
+    (<stem>_top_cN_dl_sS, FullModel_acc_top_c3_dm_sS) beside the coaches."""
+    trains, rows = [], []
+    for family, by_seed in DRIFT_LABEL_ROUNDS.items():
+        stem = ROW_STEM.get(family, MODEL[family])
+        for seed, rounds in by_seed.items():
+            for n in rounds:
+                trains.append(train_dl(n, seed, family))
+                rows += row(n, seed, name=stem + "_top_c{n}_dl_s{seed}",
+                            r=dl_workdir(n, seed, family))
+    for seed in DRIFT_START_SEEDS:
+        trains.append(train_dm(seed))
+        rows += row(FINAL_ROUND, seed, name=ROW_STEM["fulla"] + "_top_c{n}_dm_s{seed}",
+                    r=dm_workdir(seed))
+    return trains + [s.evaluation("eval_session32", ["coach_macro", *rows])] if trains else []
+
+
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
         r: str | None = None):
     """Round n's controllers at `targets`, with the drift macro; r: the model's workdir
@@ -409,4 +515,4 @@ def stages():
     for family, rounds in OTHER_ROUNDS.items():
         for seed, n in rounds.items():
             out += _other_lane(family, seed, n)
-    return out
+    return out + _session32_lane() + _more_drawn_lane()
