@@ -633,7 +633,7 @@ def test_session_32s_fullmodel_variants_change_one_thing_each_of_the_final_round
     assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in wanted]
     assert all(r.split("=", 1)[1].startswith(f"dt:{w[1]}#target=300#hold=16")
                for w, r in zip(wanted, rows[4:], strict=True))
-    assert all(names.index(by_name[f"fulla_top_c{n}_{v}{t}"]["name"]) < names.index("eval_session32")
+    assert all(names.index(f"fulla_top_c{n}_{v}{t}") < names.index("eval_session32")
                for v in ("dl", "dm") for t in ("", "_s1", "_s2"))
     # s60: train_ss with a second batch of 30 drawn-decision laps (other race seeds) beside it
     rows = by_name["eval_session32_drawn"]["args"][1].split(",")

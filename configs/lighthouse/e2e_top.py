@@ -196,13 +196,18 @@ def train(n: int, seed: int = 0, family: str = "drift") -> dict:
                       f"--config.train.steps={TOP_STEPS}"])
 
 
+def _reworked(base: dict, r: str, drop: tuple[str, ...] = (), add=()) -> dict:
+    """Training stage `base` in workdir r, its flags starting with `drop` left out and `add`
+    appended."""
+    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
+                args=[*(a for a in base["args"] if not a.startswith(drop)), *add])
+
+
 def _variant(n: int, seed: int, r: str, drop: tuple[str, ...] = (), add=(),
              family: str = "drift") -> dict:
     """Round n's training (`train`) of a family in workdir r, its flags starting with `drop`
     left out and `add` appended."""
-    base = train(n, seed, family)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[*(a for a in base["args"] if not a.startswith(drop)), *add])
+    return _reworked(train(n, seed, family), r, drop, add)
 
 
 def _advantage_flags() -> list[str]:
@@ -290,10 +295,7 @@ def train_ss(n: int, seed: int = 0, family: str = "drift") -> dict:
 
 def train_ds(n: int, seed: int = 0) -> dict:
     """train_ss's round n at the recipe's return scale (no model.rtg_scale flag)."""
-    base = train_ss(n, seed)
-    r = ds_workdir(n, seed)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[a for a in base["args"] if not a.startswith("--config.model.rtg_scale=")])
+    return _reworked(train_ss(n, seed), ds_workdir(n, seed), ("--config.model.rtg_scale=",))
 
 
 def ds_workdir(n: int, seed: int = 0) -> str:
@@ -315,11 +317,8 @@ DRIFT_LABELS = "expert_steer_drift"
 
 def train_dl(n: int, seed: int = 0, family: str = "fulla") -> dict:
     """train_ss's round n with the coach's drift decisions as the drift labels too."""
-    base = train_ss(n, seed, family)
-    r = dl_workdir(n, seed, family)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[*(a for a in base["args"] if not a.startswith("--config.data.action_labels=")),
-                      f"--config.data.action_labels={DRIFT_LABELS}"])
+    return _reworked(train_ss(n, seed, family), dl_workdir(n, seed, family),
+                     ("--config.data.action_labels=",), [f"--config.data.action_labels={DRIFT_LABELS}"])
 
 
 def dl_workdir(n: int, seed: int = 0, family: str = "fulla") -> str:
@@ -337,11 +336,8 @@ DRIFT_START_SEEDS = (0, 1, 2)
 
 def train_dm(seed: int = 0) -> dict:
     """The FullModel's FINAL_ROUND (train_ss, family fulla) from DriftModel_final_sS's model."""
-    base = train_ss(FINAL_ROUND, seed, "fulla")
-    r = dm_workdir(seed)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[*(a for a in base["args"] if not a.startswith("--config.init_from=")),
-                      f"--config.init_from={ss_workdir(FINAL_ROUND, seed)}"])
+    return _reworked(train_ss(FINAL_ROUND, seed, "fulla"), dm_workdir(seed),
+                     ("--config.init_from=",), [f"--config.init_from={ss_workdir(FINAL_ROUND, seed)}"])
 
 
 def dm_workdir(seed: int = 0) -> str:
@@ -365,12 +361,9 @@ def train_s60(seed: int = 0, family: str = "fulla") -> dict:
     """train_ss's FINAL_ROUND with the second batch of drawn laps beside the first."""
     n = FINAL_ROUND
     mine = [*rollouts(n, seed, family), sampled(n, seed, family), more_sampled(n, seed, family)]
-    base = train_ss(n, seed, family)
-    r = s60_workdir(seed, family)
-    return dict(base, name=r.rsplit("/", 1)[-1], workdir=r,
-                args=[*(a for a in base["args"] if not a.startswith(
-                    ("--config.data.store=", "--config.data.top_exempt="))),
-                      f"--config.data.store={','.join([*COACH_STORES, *mine])}",
+    return _reworked(train_ss(n, seed, family), s60_workdir(seed, family),
+                     ("--config.data.store=", "--config.data.top_exempt="),
+                     [f"--config.data.store={','.join([*COACH_STORES, *mine])}",
                       f"--config.data.top_exempt={','.join(mine)}"])
 
 
