@@ -111,4 +111,7 @@ def get_config(arg=None):
     config.train.max_eval_batches = 0  # validation batches per evaluation (0: the whole split)
     config.train.progress_bar = True  # tqdm bar with loss and throughput on stderr
     config.train.plot_every = 0  # also redraw learning_curves.png every N steps (0: at evals)
+    # train only these outputs' columns of the DT's action head (e.g. ("acceleration",)): every
+    # other parameter and the BatchNorm statistics stay as init_from loaded them; (): all train
+    config.train.only_outputs = ()
     return config

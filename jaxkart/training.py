@@ -87,6 +87,9 @@ class Task:
     loss_weights: tuple[tuple[str, float], ...]  # (name, weight) of each loss term
     replicated: NamedSharding | None = None  # sharding of the state
     batch_sharding: NamedSharding | None = None  # sharding of batches (leading axis)
+    # train.only_outputs: the action head's columns that train (every other parameter and the
+    # BatchNorm statistics stay as loaded); () trains everything
+    only_columns: tuple[int, ...] = ()
 
     def __eq__(self, other):
         return isinstance(other, Task) and self.key == other.key
@@ -120,15 +123,35 @@ def weight_decay_mask(params: Any) -> Any:
         lambda path, _: getattr(path[-1], "key", None) == "kernel", params)
 
 
-def make_optimizer(optim: ml_collections.ConfigDict,
-                   total_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Gradient clipping by global norm, then AdamW with the schedule inside Adam's update."""
+HEAD = "action_head"  # the DT's Dense of the four action outputs (models.ACTION_NAMES' order)
+
+
+def head_columns_mask(tree: Any, columns: tuple[int, ...]) -> Any:
+    """1 for the action head's `columns` (its kernel's and bias's last axis), 0 everywhere else,
+    shaped as `tree` (params, or updates of them)."""
+    def one(path, leaf):
+        if getattr(path[0], "key", None) != HEAD:
+            return jnp.zeros_like(leaf)
+        keep = jnp.zeros(leaf.shape[-1], leaf.dtype).at[jnp.array(columns)].set(1)
+        return jnp.broadcast_to(keep, leaf.shape)
+    return jax.tree_util.tree_map_with_path(one, tree)
+
+
+def make_optimizer(optim: ml_collections.ConfigDict, total_steps: int,
+                   only_columns: tuple[int, ...] = ()
+                   ) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """Gradient clipping by global norm, then AdamW with the schedule inside Adam's update; with
+    only_columns, every update outside those action-head columns is zeroed last (weight decay
+    included), so the rest of the network stays exactly as it was."""
     schedule = learning_rate_schedule(optim, total_steps)
     parts = []
     if optim.grad_clip_norm > 0:
         parts.append(optax.clip_by_global_norm(optim.grad_clip_norm))
     parts.append(optax.adamw(schedule, b1=optim.b1, b2=optim.b2, eps=optim.eps,
                              weight_decay=optim.weight_decay, mask=weight_decay_mask))
+    if only_columns:
+        parts.append(optax.stateless(lambda updates, params=None: jax.tree.map(
+            jnp.multiply, updates, head_columns_mask(updates, only_columns))))
     return optax.chain(*parts), schedule
 
 
@@ -169,7 +192,19 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array],
         loss, means = _total(task, sums, count)
         return loss, (means, updates["batch_stats"])
 
-    (loss, (means, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    if task.only_columns:  # differentiate by the head alone: the backward pass is one Dense
+        params = state.params
+
+        def head_loss(head):
+            return loss_fn({**params, HEAD: head})
+
+        (loss, (means, _)), head_grads = jax.value_and_grad(head_loss, has_aux=True)(params[HEAD])
+        grads = {**jax.tree.map(jnp.zeros_like, params), HEAD: head_grads}
+        grads = jax.tree.map(jnp.multiply, grads, head_columns_mask(grads, task.only_columns))
+        batch_stats = state.batch_stats  # the frozen network's statistics stay as loaded
+    else:
+        (loss, (means, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params)
     updates, opt_state = task.optimizer.update(grads, state.opt_state, state.params)
     new_state = TrainState(step=state.step + 1, params=optax.apply_updates(state.params, updates),
                            batch_stats=batch_stats, opt_state=opt_state, rng=state.rng)
@@ -256,7 +291,8 @@ def batch_putter(mesh: Mesh) -> Callable[[Mapping[str, np.ndarray]], dict[str, j
 def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Task:
     """The static part of the steps for config.task (its `jaxkart.tasks` entry)."""
     task = tasks.get(config.task)
-    tx, schedule = make_optimizer(config.optim, config.train.steps)
+    only_columns = tuple(ACTION_NAMES.index(name) for name in config.train.only_outputs)
+    tx, schedule = make_optimizer(config.optim, config.train.steps, only_columns)
     weights = task.loss_weights(config)
     replicated = batch_sharding = None
     if mesh is not None:
@@ -267,12 +303,13 @@ def make_task(config: ml_collections.ConfigDict, mesh: Mesh | None = None) -> Ta
         "optim": checkpoints.config_to_dict(config.optim),
         "steps": config.train.steps if config.optim.schedule == "cosine" else None,
         "loss_weights": weights, "loss": checkpoints.config_to_dict(config.loss),
+        "only_outputs": list(config.train.only_outputs),
         "devices": None if mesh is None else [d.id for d in mesh.devices.flat]}, sort_keys=True)
     return Task(key=key, name=task.name,
                 model=task.model(ml_collections.FrozenConfigDict(config.model)),
                 model_inputs=task.model_inputs, loss_sums=task.loss_sums(config), optimizer=tx,
                 learning_rate=schedule, loss_weights=weights, replicated=replicated,
-                batch_sharding=batch_sharding)
+                batch_sharding=batch_sharding, only_columns=only_columns)
 
 
 def init_variables(config: ml_collections.ConfigDict, rng: jax.Array) -> dict:
@@ -502,6 +539,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     if not 0.0 <= threshold < 1.0 or (threshold and "acceleration" not in predict):
         raise ConfigError(f"model.acceleration_threshold must be in [0, 1) and needs "
                           f"'acceleration' in model.predict, not {threshold} with {predict}")
+    only = tuple(config.train.only_outputs)
+    if only and (task.name != "dt" or any(name not in predict for name in only)):
+        raise ConfigError(f"train.only_outputs must name predicted actions of a DT or BC "
+                          f"(model.predict {predict}), e.g. \"('acceleration',)\", not {only!r}")
     hidden = config.model.hidden_action_inputs
     if any(name not in ACTION_NAMES for name in hidden):
         raise ConfigError(f"model.hidden_action_inputs must be a tuple of names from "

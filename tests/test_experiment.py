@@ -931,3 +931,92 @@ def test_the_acceleration_decision_lanes_are_their_base_lanes_with_one_flag(fami
             for spec in collect.expand_schedule(load_config(stage["config"])):
                 assert seeds.setdefault(spec.seed, stage["name"]) == stage["name"], spec.seed
     assert not set(seeds) & set(range(1234, 1254))
+
+
+def test_session_33s_fullmodel_learns_its_throttle_alone_on_the_driftmodels_final_model():
+    """e2e_top.py's ho variant: session 32's dm training (the FullModel's final-round data from
+    DriftModel_final_sS) with the action head's acceleration column the only weights that
+    learn and the throttle input hidden at 1, as the DriftModel saw it; then one evaluation of
+    its three seeds' rows beside the coaches; and hl, the same at a read-out's learning rate
+    and steps, with its own evaluation after it."""
+    from configs.lighthouse import e2e_top
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_top.py")
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    n = e2e_top.FINAL_ROUND
+    for seed in (0, 1, 2):
+        tail = f"_s{seed}" if seed else ""
+        dm, ho = by_name[f"fulla_top_c{n}_dm{tail}"], by_name[f"fulla_top_c{n}_ho{tail}"]
+        assert ho["workdir"] == e2e_top.ho_workdir(seed) != dm["workdir"]
+        assert ho["args"] == [*dm["args"], *e2e_top._HEAD_ONLY]
+        assert _arg(ho, "init_from") == f"runs/closed_loop/drift_top_c{n}_ss{tail}"
+        config = _trained_config(ho)
+        training.validate_config(config)
+        assert tuple(config.train.only_outputs) == ("acceleration",)
+        assert tuple(config.model.hidden_action_inputs) == ("acceleration",)
+        assert tuple(config.model.predict) == ("steer", "acceleration", "drift")
+        assert config.model.acceleration_threshold == 0.5
+        assert names.index(f"drift_top_c{n}_ss{tail}") < names.index(ho["name"])
+        assert names.index(f"collect_fas_r{n}{tail}") < names.index(ho["name"])
+        assert names.index(ho["name"]) < names.index("eval_session33")
+        # hl: ho at a read-out's learning rate and steps, nothing else changed
+        hl = by_name[f"fulla_top_c{n}_hl{tail}"]
+        assert hl["workdir"] == e2e_top.hl_workdir(seed) not in (ho["workdir"], dm["workdir"])
+        changed = ("--config.optim.learning_rate=", "--config.train.steps=")
+        assert [a for a in hl["args"] if not a.startswith(changed)] == [
+            a for a in ho["args"] if not a.startswith(changed)]
+        assert (float(_arg(hl, "optim.learning_rate")), int(_arg(hl, "train.steps"))) == \
+            e2e_top.HEAD_LR
+        assert float(_arg(ho, "optim.learning_rate")) < e2e_top.HEAD_LR[0]
+        assert names.index("eval_session33") < names.index(hl["name"]) < names.index(
+            "eval_session33_hl")
+    for evaluation, tag in (("eval_session33", "ho"), ("eval_session33_hl", "hl")):
+        rows = by_name[evaluation]["args"][1].split(",")
+        assert rows[:4] == ["coach", "coach_drift", "ai", "coach_macro"]
+        mine = [(f"FullModel_acc_top_c{n}_{tag}_s{seed}",
+                 (e2e_top.ho_workdir if tag == "ho" else e2e_top.hl_workdir)(seed))
+                for seed in (0, 1, 2)]
+        assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in mine]
+        assert all(r.split("=", 1)[1].startswith(f"dt:{w[1]}#target=300#hold=16")
+                   for w, r in zip(mine, rows[4:], strict=True))
+
+
+def test_session_33s_dd_variant_adds_the_driftmodels_final_laps_to_the_dm_training():
+    """e2e_top.py's dd variant: session 32's dm training with 30 laps of DriftModel_final_sS
+    and 30 with steering noise (dagger_collect.py's dfm4/dfx4, race seeds of their own) kept
+    beside its data; collected before it trains; one evaluation of its rows."""
+    from configs.lighthouse import dagger_collect, e2e_top
+
+    stages = experiment.load_stages("configs/lighthouse/e2e_top.py")
+    names, by_name = [s["name"] for s in stages], {s["name"]: s for s in stages}
+    n = e2e_top.FINAL_ROUND
+    race_seeds = {}
+    for seed in (0, 1, 2):
+        tail = f"_s{seed}" if seed else ""
+        dm, dd = by_name[f"fulla_top_c{n}_dm{tail}"], by_name[f"fulla_top_c{n}_dd{tail}"]
+        theirs = [f"data/closed_loop/dfm_r{n + 1}{tail}", f"data/closed_loop/dfx_r{n + 1}{tail}"]
+        for field in ("data.store", "data.top_exempt"):
+            assert _arg(dd, field).split(",") == [*_arg(dm, field).split(","), *theirs]
+        assert sorted(a for a in dd["args"] if "data.store" not in a and "top_exempt" not in a) \
+            == sorted(a for a in dm["args"] if "data.store" not in a and "top_exempt" not in a)
+        assert _arg(dd, "init_from") == f"runs/closed_loop/drift_top_c{n}_ss{tail}"
+        for lane, store in zip(("dfm", "dfx"), theirs, strict=True):
+            config = dagger_collect.get_config(f"{lane}{n + 1}{tail}")
+            [spec] = config.schedule
+            assert config.store == store and spec["beta"] == 0.0
+            assert spec["learner"] == f"dt:runs/closed_loop/drift_top_c{n}_ss{tail}"
+            assert ("steer_noise" in spec) == (lane == "dfx")
+            race_seeds[store] = set(range(config.base_seed, config.base_seed + spec["episodes"]))
+            assert names.index(f"drift_top_c{n}_ss{tail}") < names.index(
+                f"collect_{lane}_r{n + 1}{tail}") < names.index(dd["name"])
+        assert names.index(dd["name"]) < names.index("eval_session33_dd")
+    seeds = [s for r in race_seeds.values() for s in r]
+    assert len(seeds) == len(set(seeds)) == 180 and min(seeds) > 3_130_000  # past every lane's
+    with pytest.raises(ValueError, match="round 4 only"):
+        e2e_top.final_driver(2)
+    rows = by_name["eval_session33_dd"]["args"][1].split(",")
+    assert rows[:4] == ["coach", "coach_drift", "ai", "coach_macro"]
+    assert [r.split("=", 1)[0] for r in rows[4:]] == [
+        f"FullModel_acc_top_c{n}_dd_s{seed}" for seed in (0, 1, 2)]
+    assert all(r.split("=", 1)[1].startswith(f"dt:{e2e_top.dd_workdir(seed)}#target=300#hold=16")
+               for seed, r in zip((0, 1, 2), rows[4:], strict=True))

@@ -448,3 +448,49 @@ def test_init_from_an_rgb_model_starts_a_grayscale_one_that_sees_gray_frames_ali
     rgb = models.encode_images(variables, frames, config=config.model)
     as_gray = models.encode_images(grown, frames, config=gray.model)
     np.testing.assert_allclose(np.asarray(as_gray), np.asarray(rgb), rtol=1e-4, atol=1e-4)
+
+
+def test_only_outputs_trains_the_acceleration_column_alone_on_a_loaded_driftmodel(store,
+                                                                                  tmp_path):
+    # A DriftModel-like DT (steer and drift predicted, the acceleration input fixed at 1) is
+    # the start of a FullModel that learns its throttle and nothing else.
+    drift = tiny_config(store)
+    drift.model.predict = ("steer", "drift")
+    variables = training.init_variables(drift, jax.random.PRNGKey(11))
+    save_best_checkpoint(tmp_path / "drift", variables, drift)
+    full = tiny_config(store)
+    full.model.predict = ("steer", "acceleration", "drift")
+    full.model.hidden_action_inputs = ("acceleration",)  # the trunk sees what it saw: 1
+    full.train.only_outputs = ("acceleration",)
+    full.init_from = str(tmp_path / "drift")
+    training.validate_config(full)
+    task, state, put, splits = start(full)
+    loaded = jax.device_get(state)
+    batch = put(next(iter(input_pipeline.eval_batches(splits.train, batch_size=2))))
+    losses = []
+    for _ in range(6):
+        state, step_metrics = training.train_step(state, batch, task)
+        losses.append(float(step_metrics["loss_acceleration"]))
+    trained = jax.device_get(state)
+    # Exactly the acceleration column (kernel and bias) moved; every other parameter and the
+    # BatchNorm statistics are bit for bit the DriftModel's.
+    head, old = trained.params["action_head"], loaded.params["action_head"]
+    assert not np.allclose(head["kernel"][:, 1], old["kernel"][:, 1])
+    assert head["bias"][1] != old["bias"][1]
+    for column in (0, 2, 3):
+        np.testing.assert_array_equal(head["kernel"][:, column], old["kernel"][:, column])
+        np.testing.assert_array_equal(head["bias"][column], old["bias"][column])
+    rest = lambda tree: {k: v for k, v in tree.items() if k != "action_head"}  # noqa: E731
+    for a, b in zip(jax.tree.leaves(rest(trained.params)), jax.tree.leaves(rest(loaded.params)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(trained.batch_stats), jax.tree.leaves(loaded.batch_stats),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert losses[-1] < losses[0]  # the throttle does learn
+    # Bad input: an output the model does not predict is one clear error before anything runs.
+    bad = tiny_config(store)
+    bad.train.only_outputs = ("brake",)
+    with pytest.raises(training.ConfigError, match="train.only_outputs"):
+        training.validate_config(bad)
+

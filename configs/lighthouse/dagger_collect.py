@@ -47,14 +47,17 @@ with the acceleration a decision (fulla_top_cN), "bamN[_sS]" / "baxN[_sS]" / "ba
 behaviour-cloning control so (bca_top_cN); "n2mN[_sS]" / "n2xN[_sS]" for
 configs/lighthouse/nodrift_top.py's NoDriftModel of round N-1 (round 0: nodrift_e2e_shipped) and
 "ncmN[_sS]" / "ncxN[_sS]" for its top round N-1, the no-drift coach labelling (no macro);
-"fatN[_sS]" a second batch of "fasN[_sS]"'s drawn decisions (e2e_top.py's s60 variant).
+"fatN[_sS]" a second batch of "fasN[_sS]"'s drawn decisions (e2e_top.py's s60 variant);
+"dfm4[_sS]" / "dfx4[_sS]" laps of the DriftModel's final model (e2e_top.py's dd variant:
+DriftModel_final_sS, drift_top_c3_ss[_sS], drives; "dfx" with steering noise).
 Race seeds are ones no evaluation uses (30_000 / 40_000 / 50_000 / 60_000 / 90_000 / 95_000
 / 110_000 / 120_000 (ftm: 150_000; e2m: 200_000; e2x: 300_000; f2m: 400_000; f2x: 500_000;
 b2m: 600_000; b2x: 700_000; d2m: 800_000; d2x: 900_000; t2m: 1_000_000; t2x: 1_100_000;
 tcm: 1_200_000; tcx: 1_300_000; fcm: 1_400_000; fcx: 1_500_000; bcm: 1_600_000;
 bcx: 1_700_000; tcs: 1_800_000; fcs: 1_900_000; bcs: 2_000_000; fam: 2_100_000;
 fax: 2_200_000; fas: 2_300_000; bam: 2_400_000; bax: 2_500_000; bas: 2_600_000; n2m: 2_700_000; n2x: 2_800_000;
-ncm: 2_900_000; ncx: 3_000_000; fat: 3_100_000)
+ncm: 2_900_000; ncx: 3_000_000; fat: 3_100_000;
+dfm: 3_200_000; dfx: 3_300_000)
 + 10_000 S + 1000 N + i;
 evaluations: 1234 + r).
 """
@@ -162,6 +165,11 @@ def _seeded_macro_lanes() -> dict:
                                                E2E_TARGETS, E2E_EPISODES,
                                                dict(drift_sample=True, drift_band=SAMPLE_BAND))
            for family, base in (("fulla", 3_100_000),)},
+        # the DriftModel's final model of seed S drives (e2e_top.py's dd variant): "dfm4", "dfx4"
+        **{lane: (base, lambda n, s: e2e_top.final_driver(n, s), E2E_TARGETS, E2E_EPISODES,
+                  dict(steer_noise=EXPLORE_NOISE) if noise else {})
+           for (lane, base), noise in zip(e2e_top.FINAL_DRIVER_LANES.items(), (0, 1),
+                                          strict=True)},
         **{lanes[noise]: (base + 100_000 * noise, learner, nodrift_top.TARGETS, E2E_EPISODES,
                           {**no_drift, **(dict(steer_noise=EXPLORE_NOISE) if noise else {})})
            for lanes, base, learner in ((nodrift_top.ROUND1_LANES, 2_700_000,

@@ -403,6 +403,115 @@ def _session32_lane() -> list[dict]:
     return trains + [s.evaluation("eval_session32", ["coach_macro", *rows])] if trains else []
 
 
+# Session 33: the seeds whose FullModel FINAL_ROUND also trains its throttle alone on the
+# DriftModel's final model (fulla_top_c3_ho[_sS]: train_dm's start and train_ss's data, flags and
+# labels, with train.only_outputs=acceleration: only the action head's acceleration column
+# learns, every other weight stays the DriftModel's, and model.hidden_action_inputs=acceleration,
+# so its network sees the throttle input at 1 as the DriftModel always did). Session 32's dm
+# (the same start, every weight trained) lost the DriftModel's fast line in 500 steps, and
+# session 30's threshold screen found the throttle's lifts (4-7 % of the FullModel's steps) cost
+# no time: what the FullModel lacks is the DriftModel's line, not a better throttle.
+HEAD_ONLY_SEEDS = (0, 1, 2)
+_HEAD_ONLY = ("--config.train.only_outputs=('acceleration',)",
+              "--config.model.hidden_action_inputs=('acceleration',)")
+
+
+def train_ho(seed: int = 0) -> dict:
+    """train_dm with the throttle's output alone trained (_HEAD_ONLY)."""
+    return _reworked(train_dm(seed), ho_workdir(seed), add=_HEAD_ONLY)
+
+
+def ho_workdir(seed: int = 0) -> str:
+    return f"{paths.CLOSED}/fulla_top_c{FINAL_ROUND}_ho{_suffix(seed)}"
+
+
+# Session 33: ho's throttle column, a linear read-out of features that never learnt the throttle,
+# fit the coach's 0/1 throttle no better than a constant at the recipe's learning rate (validation
+# MSE 0.126 against the end-to-end FullModel's 0.031). hl: the same at a read-out's learning
+# rate and twice the steps (HEAD_LR).
+HEAD_LR = (3e-3, 1000)
+
+
+def train_hl(seed: int = 0) -> dict:
+    """train_ho at HEAD_LR's learning rate and steps."""
+    lr, steps = HEAD_LR
+    return _reworked(train_ho(seed), hl_workdir(seed),
+                     ("--config.optim.learning_rate=", "--config.train.steps="),
+                     [f"--config.optim.learning_rate={lr:g}", f"--config.train.steps={steps}"])
+
+
+def hl_workdir(seed: int = 0) -> str:
+    return f"{paths.CLOSED}/fulla_top_c{FINAL_ROUND}_hl{_suffix(seed)}"
+
+
+# Session 33: the seeds whose FullModel FINAL_ROUND also trains on laps of the DriftModel's final
+# model beside its own data (fulla_top_c3_dd[_sS]: train_dm, the same start DriftModel_final_sS
+# and train_ss's data, with 30 laps DriftModel_final_sS drives, FINAL_DRIVER_LANES, and 30 with
+# steering noise added, every one kept; the recipe's labels: the coach's steer, the driver's
+# own drift and throttle, full on the DriftModel's laps). Session 32's dm trained from that
+# model on the FullModel's laps alone, which take the fast line on 6-8 of 20 runs against its
+# 13-15, and lost it; here the data show that line as often as the DriftModel takes it.
+FINAL_DRIVER_LANES = {"dfm": 3_200_000, "dfx": 3_300_000}  # lane: race seed base (dagger_collect)
+FINAL_DRIVER_SEEDS = (0, 1, 2)
+
+
+def final_driver(n: int, seed: int = 0) -> str:
+    """Who drives FINAL_DRIVER_LANES's round n (= FINAL_ROUND + 1): DriftModel_final_sS."""
+    if n != FINAL_ROUND:
+        raise ValueError(f"the final model's laps are round {FINAL_ROUND + 1} only, not {n + 1}")
+    return ss_workdir(FINAL_ROUND, seed)
+
+
+def final_driven(seed: int = 0) -> list[str]:
+    """The stores of the DriftModel's final model's laps of a seed."""
+    return [f"{paths.DAGGER_DATA}/{lane}_r{FINAL_ROUND + 1}{_suffix(seed)}"
+            for lane in FINAL_DRIVER_LANES]
+
+
+def train_dd(seed: int = 0) -> dict:
+    """train_dm with the DriftModel's final model's laps (final_driven) beside its data."""
+    dm, theirs = train_dm(seed), final_driven(seed)
+    store, exempt = (_flag(dm, f).split(",") for f in ("data.store", "data.top_exempt"))
+    return _reworked(dm, dd_workdir(seed), ("--config.data.store=", "--config.data.top_exempt="),
+                     [f"--config.data.store={','.join([*store, *theirs])}",
+                      f"--config.data.top_exempt={','.join([*exempt, *theirs])}"])
+
+
+def _flag(stage: dict, field: str) -> str:
+    [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
+    return value
+
+
+def dd_workdir(seed: int = 0) -> str:
+    return f"{paths.CLOSED}/fulla_top_c{FINAL_ROUND}_dd{_suffix(seed)}"
+
+
+def _final_driver_lane() -> list[dict]:
+    """FINAL_DRIVER_SEEDS's collections and dd trainings, then one evaluation of their rows
+    (FullModel_acc_top_c3_dd_sS) beside the coaches."""
+    out, rows = [], []
+    for seed in FINAL_DRIVER_SEEDS:
+        out += e2e_rounds._collections(tuple(FINAL_DRIVER_LANES), FINAL_ROUND + 1, seed)
+        out.append(train_dd(seed))
+        rows += row(FINAL_ROUND, seed, name=ROW_STEM["fulla"] + "_top_c{n}_dd_s{seed}",
+                    r=dd_workdir(seed))
+    return out + [s.evaluation("eval_session33_dd", ["coach_macro", *rows])] if out else []
+
+
+def _session33_lane() -> list[dict]:
+    """HEAD_ONLY_SEEDS's trainings (ho, then hl), each followed by one evaluation of its rows
+    (FullModel_acc_top_c3_<ho|hl>_sS) beside the coaches."""
+    out = []
+    for tag, make, where in (("ho", train_ho, ho_workdir), ("hl", train_hl, hl_workdir)):
+        trains = [make(seed) for seed in HEAD_ONLY_SEEDS]
+        rows = [r for seed in HEAD_ONLY_SEEDS for r in row(
+            FINAL_ROUND, seed, name=ROW_STEM["fulla"] + f"_top_c{{n}}_{tag}_s{{seed}}",
+            r=where(seed))]
+        out += trains + [s.evaluation("eval_session33" + ("" if tag == "ho" else "_" + tag),
+                                      ["coach_macro", *rows])] if trains else []
+    return out
+
+
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
         r: str | None = None):
     """Round n's controllers at `targets`, with the drift macro; r: the model's workdir
@@ -508,4 +617,5 @@ def stages():
     for family, rounds in OTHER_ROUNDS.items():
         for seed, n in rounds.items():
             out += _other_lane(family, seed, n)
-    return out + _session32_lane() + _more_drawn_lane()
+    return (out + _session32_lane() + _more_drawn_lane() + _session33_lane()
+            + _final_driver_lane())
