@@ -920,7 +920,12 @@ def test_the_acceleration_decision_lanes_are_their_base_lanes_with_one_flag(fami
         assert group["drift_sample"]
         assert group["learner"].endswith(f"{family}_top_c{final - 1}{tail}")
         rows = by_name[f"eval_{family}_top_c{tail}"]["args"][1]
-        assert f"{model}_final_s{seed}=dt:runs/closed_loop/{family}_top_c{final}_ss{tail}#" in rows
+        ss = f"=dt:runs/closed_loop/{family}_top_c{final}_ss{tail}#"
+        if family in e2e_top.FINAL_ROWS:  # a later variant carries the rows
+            assert f"{e2e_top.ROW_STEM[family]}_top_c{final}_ss_s{seed}{ss}" in rows
+            assert f"{model}_final_s" not in rows
+        else:
+            assert f"{model}_final_s{seed}{ss}" in rows
         assert f"{model}_acc_top_c0_s{seed}=dt:runs/closed_loop/{family}_top_c0{tail}#" in rows
         theirs = by_name[f"eval_{base}_top_c{tail}"]["args"][1]
         assert f"{model}_top_c{final}_ss_s{seed}=dt:runs/closed_loop/{base}_top_c{final}_ss{tail}#" in theirs
@@ -976,9 +981,18 @@ def test_session_33s_fullmodel_learns_its_throttle_alone_on_the_driftmodels_fina
         mine = [(f"FullModel_acc_top_c{n}_{tag}_s{seed}",
                  (e2e_top.ho_workdir if tag == "ho" else e2e_top.hl_workdir)(seed))
                 for seed in (0, 1, 2)]
-        assert [r.split("=", 1)[0] for r in rows[4:]] == [w[0] for w in mine]
+        assert [r.split("=", 1)[0] for r in rows[4:7]] == [w[0] for w in mine]
         assert all(r.split("=", 1)[1].startswith(f"dt:{w[1]}#target=300#hold=16")
-                   for w, r in zip(mine, rows[4:], strict=True))
+                   and "acceleration_threshold" not in r
+                   for w, r in zip(mine, rows[4:7], strict=True))
+    # The FullModel rows are hl's at the threshold picked off the protocol, played beside
+    # hl at the recipe's 0.5, and named by no other evaluation.
+    assert rows[7:] == [f"FullModel_final_s{seed}=dt:{e2e_top.hl_workdir(seed)}#target=300#hold=16"
+                        f"#cooldown=6#acceleration_threshold=0.3" for seed in (0, 1, 2)]
+    assert e2e_top.HL_THRESHOLD == 0.3 < e2e_top.ACCELERATION_THRESHOLD
+    named = [r.split("=", 1)[0] for stage in stages if stage["run"] == "evaluate"
+             for r in stage["args"][1].split(",") if r.startswith("FullModel_final_s")]
+    assert named == [f"FullModel_final_s{seed}" for seed in (0, 1, 2)]
 
 
 def test_session_33s_dd_variant_adds_the_driftmodels_final_laps_to_the_dm_training():

@@ -498,18 +498,40 @@ def _final_driver_lane() -> list[dict]:
     return out + [s.evaluation("eval_session33_dd", ["coach_macro", *rows])] if out else []
 
 
+# Session 33: hl's throttle threshold, picked on race seeds 9000+ (0.5, 0.3 and 0.15 on its three
+# seeds: 0.3 faster than 0.5 on 16 runs of 30, slower on 5; 0.15 rescued 6 times) and played on
+# the protocol beside hl at 0.5: 581.5, 581 and 580, each 20/20 (on seeds 7000+ 581.5, 580, 580).
+HL_THRESHOLD = 0.3
+# The families whose issue rows, <Model>_final_sS, are a later variant's rather than their
+# FINAL_ROUND ss rows (which keep the lane's name, <stem>_top_cN_ss_sS): (its workdir, the rows'
+# added options). Session 33: the FullModel's are hl's at HL_THRESHOLD, its throttle learnt
+# alone on the DriftModel's final weights; the end-to-end recipe's rows were FullModel_final_sS
+# until then (584, 586, 590.5), FullModel_acc_top_c3_ss_sS since.
+FINAL_ROWS = {"fulla": (hl_workdir, f"#acceleration_threshold={HL_THRESHOLD:g}")}
+
+
 def _session33_lane() -> list[dict]:
     """HEAD_ONLY_SEEDS's trainings (ho, then hl), each followed by one evaluation of its rows
-    (FullModel_acc_top_c3_<ho|hl>_sS) beside the coaches."""
+    (FullModel_acc_top_c3_<ho|hl>_sS) beside the coaches; hl's with FINAL_ROWS's FullModel rows
+    (FullModel_final_sS, hl at HL_THRESHOLD) beside them."""
     out = []
     for tag, make, where in (("ho", train_ho, ho_workdir), ("hl", train_hl, hl_workdir)):
         trains = [make(seed) for seed in HEAD_ONLY_SEEDS]
         rows = [r for seed in HEAD_ONLY_SEEDS for r in row(
             FINAL_ROUND, seed, name=ROW_STEM["fulla"] + f"_top_c{{n}}_{tag}_s{{seed}}",
             r=where(seed))]
+        if tag == "hl":
+            rows += final_rows("fulla")
         out += trains + [s.evaluation("eval_session33" + ("" if tag == "ho" else "_" + tag),
                                       ["coach_macro", *rows])] if trains else []
     return out
+
+
+def final_rows(family: str) -> list[str]:
+    """A FINAL_ROWS family's issue rows, <Model>_final_sS, one a seed."""
+    where, options = FINAL_ROWS[family]
+    return [r + options for seed in HEAD_ONLY_SEEDS
+            for r in row(FINAL_ROUND, seed, name=MODEL[family] + "_final_s{seed}", r=where(seed))]
 
 
 def row(n: int, seed: int = 0, targets=(PICKED,), name: str = "DriftModel_top_c{n}_s{seed}",
@@ -529,8 +551,10 @@ def final_family(family: str) -> bool:
 
 
 def ss_name(n: int, name: str, family: str = "drift") -> str:
-    """The ss variant's row name: FINAL_ROUND's is the issue's <Model>_final_s{seed}."""
-    return (MODEL[family] + "_final_s{seed}" if n == FINAL_ROUND and final_family(family)
+    """The ss variant's row name: FINAL_ROUND's is the issue's <Model>_final_s{seed}, unless a
+    later variant's rows carry it (FINAL_ROWS)."""
+    return (MODEL[family] + "_final_s{seed}"
+            if n == FINAL_ROUND and final_family(family) and family not in FINAL_ROWS
             else name.replace("}_", "}_ss_", 1))
 
 
