@@ -361,8 +361,13 @@ def train_s60(seed: int = 0, family: str = "fulla") -> dict:
     """train_ss's FINAL_ROUND with the second batch of drawn laps beside the first."""
     n = FINAL_ROUND
     mine = [*rollouts(n, seed, family), sampled(n, seed, family), more_sampled(n, seed, family)]
-    return _reworked(train_ss(n, seed, family), s60_workdir(seed, family),
-                     ("--config.data.store=", "--config.data.top_exempt="),
+    return _on_rollouts(train_ss(n, seed, family), s60_workdir(seed, family), mine)
+
+
+def _on_rollouts(base: dict, r: str, mine: list[str]) -> dict:
+    """Training stage `base` in workdir r on the coach's laps and the rollout stores `mine`,
+    every one of them kept (data.top_exempt)."""
+    return _reworked(base, r, ("--config.data.store=", "--config.data.top_exempt="),
                      [f"--config.data.store={','.join([*COACH_STORES, *mine])}",
                       f"--config.data.top_exempt={','.join(mine)}"])
 
@@ -470,16 +475,9 @@ def final_driven(seed: int = 0) -> list[str]:
 
 def train_dd(seed: int = 0) -> dict:
     """train_dm with the DriftModel's final model's laps (final_driven) beside its data."""
-    dm, theirs = train_dm(seed), final_driven(seed)
-    store, exempt = (_flag(dm, f).split(",") for f in ("data.store", "data.top_exempt"))
-    return _reworked(dm, dd_workdir(seed), ("--config.data.store=", "--config.data.top_exempt="),
-                     [f"--config.data.store={','.join([*store, *theirs])}",
-                      f"--config.data.top_exempt={','.join([*exempt, *theirs])}"])
-
-
-def _flag(stage: dict, field: str) -> str:
-    [value] = [a.split("=", 1)[1] for a in stage["args"] if a.startswith(f"--config.{field}=")]
-    return value
+    n = FINAL_ROUND
+    mine = [*rollouts(n, seed, "fulla"), sampled(n, seed, "fulla"), *final_driven(seed)]
+    return _on_rollouts(train_dm(seed), dd_workdir(seed), mine)
 
 
 def dd_workdir(seed: int = 0) -> str:
