@@ -51,16 +51,25 @@ def rows(summaries: dict[str, dict], train: set[str]) -> list[dict]:
                         "controller": name, "runs": row["runs"], "median": median,
                         "finish_rate": row["finish_rate"],
                         "time_limit": summary["protocol"]["max_steps"],
+                        "base_seed": summary["protocol"].get("base_seed"),
                         "vs_ai": None if not reference else median / reference})
     return out
 
 
+def _settings(table: list[dict]) -> str:
+    """How the evaluations were played, from their rows: "20 runs, race seeds 1234+"."""
+    runs = sorted({r["runs"] for r in table})
+    seeds = sorted({r["base_seed"] for r in table if r.get("base_seed") is not None})
+    out = "/".join(str(n) for n in runs) + " runs a controller"
+    return out + (", race seeds " + "/".join(f"{s}+" for s in seeds) if seeds else "")
+
+
 def markdown(table: list[dict], controllers: list[str]) -> str:
     lines = ["# Every race track", "",
-             "Made by `python -m jaxkart.track_report` from one evaluation per track (the "
-             "protocol as on lighthouse: 20 runs, seeds 1234+, start perturbation; the time "
-             "limit 850 steps per 880 m of lap). Per controller: median steps / finish rate; "
-             "in brackets the median as a share of the game AI's.", "",
+             "Made by `python -m jaxkart.track_report` from one evaluation per track "
+             f"({_settings(table)}; the protocol is 20 runs, seeds 1234+, start perturbation; "
+             "the time limit 850 steps per 880 m of lap). Per controller: median steps / finish "
+             "rate; in brackets the median as a share of the game AI's.", "",
              "| track | split | limit | " + " | ".join(controllers) + " |",
              "|---|---|---|" + "---|" * len(controllers)]
     by_track: dict[str, dict] = {}

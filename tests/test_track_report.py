@@ -12,10 +12,10 @@ from jaxkart import experiment, track_report
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _summary(track, medians, finish=None, limit=850):
+def _summary(track, medians, finish=None, limit=850, runs=20, base_seed=1234):
     finish = finish or {}
-    return {"protocol": {"track": track, "max_steps": limit},
-            "table": [{"controller": name, "runs": 20, "steps": {"median": m},
+    return {"protocol": {"track": track, "max_steps": limit, "base_seed": base_seed},
+            "table": [{"controller": name, "runs": runs, "steps": {"median": m},
                        "finish_rate": finish.get(name, 1.0)} for name, m in medians.items()]}
 
 
@@ -36,12 +36,25 @@ def test_the_report_tables_every_track_against_the_ai(tmp_path):
     assert lines[0].endswith("| 608 / 1.00 (0.921) | 660 / 1.00 | - |")
     assert "950 / 0.90 (0.950)" in lines[2]
     assert "- dt: every run finished on 0 of 1 tracks (not on abyss)" in text
+    assert "(20 runs a controller, race seeds 1234+;" in text
     assert (tmp_path / "out" / "median_steps.png").stat().st_size > 5000
     rows = json.loads((tmp_path / "out" / "results.json").read_text())["rows"]
     assert {(r["track"], r["split"]) for r in rows} >= {("abyss", "held out"),
                                                          ("zengarden", "train")}
     with pytest.raises(SystemExit, match="no <track>/summary.json"):
         track_report.main(["--evals", str(tmp_path / "out"), "--out", str(tmp_path / "x")])
+
+
+def test_the_report_says_how_its_evaluations_were_played(tmp_path):
+    # a screen (10 runs on seeds 9000+) is not called the protocol
+    for track in ("lighthouse", "zengarden"):
+        (tmp_path / "screen" / track).mkdir(parents=True)
+        (tmp_path / "screen" / track / "summary.json").write_text(json.dumps(
+            _summary(track, {"coach": 608, "ai": 660}, runs=10, base_seed=9000)))
+    assert track_report.main(["--evals", str(tmp_path / "screen"), "--out",
+                              str(tmp_path / "out")]) == 0
+    text = (tmp_path / "out" / "results.md").read_text()
+    assert "(10 runs a controller, race seeds 9000+;" in text and "20 runs a controller" not in text
 
 
 def test_the_track_experiment_keeps_held_out_tracks_out_of_training():
@@ -193,3 +206,64 @@ def test_dagger_rounds_chain_learners_and_seeds_on_the_training_tracks_only():
     stores = next(a for a in stage["args"] if a.startswith("--config.data.store=")).split("=")[1]
     assert len(stores.split(",")) == 3 * len(split.TRAIN)
     assert f"--config.init_from={dagger.workdir(1)}" in stage["args"]
+
+
+def test_five_track_dagger_rounds_start_from_dt5_and_label_every_state_with_the_coach():
+    from configs.tracks import collect, evaluate_models, five_dagger, five_tracks, multitrack, split
+
+    stages = experiment.load_stages("configs/tracks/five_dagger.py")
+    by_name = {s["name"]: s for s in stages}
+    # Round 1's learner is five_tracks.py's last model; each round mixes with the coach at
+    # 0.5 ** N in its first group and drives alone in its second, asked for the protocol's target.
+    first = five_dagger.get_config("candela_city_1")
+    mixed, alone = first.schedule
+    assert mixed["learner"] == alone["learner"] == f"dt:{five_tracks.R}/dt5"
+    assert (mixed["beta"], alone["beta"]) == (0.5, 0.0)
+    assert mixed["target_per_metre"] == [evaluate_models.TARGET_PER_METRE]
+    assert mixed["perturb_max_steps"] == 15 and first.store == five_dagger.store("candela_city", 1)
+    # Race seeds of every round and track are distinct and none an evaluation's or a screen's.
+    seeds = [five_dagger.get_config(f"{t}_{n}").base_seed + i for t in five_dagger.TRACKS
+             for n in range(1, len(five_dagger.ROUNDS) + 1)
+             for i in range(sum(k for _, k in five_dagger.GROUPS))]
+    assert len(set(seeds)) == len(seeds) and min(seeds) > 100_000
+    for bad in ("abyss_1", "candela_city_0", f"candela_city_{len(five_dagger.ROUNDS) + 1}"):
+        with pytest.raises(ValueError, match="training track"):
+            five_dagger.get_config(bad)
+    # Round N trains from round N-1 on the coach laps and rounds 1..N, those upweighted.
+    for n, (name, _) in enumerate(five_dagger.ROUNDS, 1):
+        args = by_name[name]["args"]
+        stores = next(a for a in args if a.startswith("--config.data.store=")).split("=")[1]
+        rounds = [five_dagger.store(t, r) for r in range(1, n + 1) for t in five_dagger.TRACKS]
+        assert stores.split(",") == [collect.store(f"{t}_x5") for t in five_dagger.TRACKS] + rounds
+        assert f"--config.init_from={five_dagger.workdir(n - 1)}" in args
+        assert f"--config.data.upweight_stores={','.join(rounds)}" in args
+        assert "--config.model.frozen_encoder=False" in args
+        names = [s["name"] for s in stages]
+        collected = max(names.index(f"collect_{t}_{name}") for t in five_dagger.TRACKS)
+        assert collected < names.index(name)
+        if n > five_dagger.GRAY_ROUNDS:
+            assert f"{name}_gray" not in by_name
+            continue
+        assert names.index(name) < names.index(f"{name}_gray")
+        # the gray twin: the same data and steps, from the twin before (round 0: dt5's RGB)
+        gray = by_name[f"{name}_gray"]["args"]
+        assert multitrack.GRAY in gray and multitrack.GRAY not in args
+        assert [a for a in gray if "grayscale" not in a and "init_from" not in a] == [
+            a for a in args if "init_from" not in a]
+        assert f"--config.init_from={five_dagger.workdir(n - 1, gray=n > 1)}" in gray
+    # Screens on seeds 9000+ of the training tracks only; the held-out tracks see the protocol.
+    evals = {n: s["args"] for n, s in by_name.items() if s["run"] == "evaluate"}
+    assert {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen")} == set(
+        five_dagger.TRACKS) and set(five_dagger.TRACKS) <= set(split.TRAIN)
+    assert all(a[a.index("--base_seed") + 1] == "9000" for n, a in evals.items()
+               if n.startswith("screen"))
+    assert {n.split("_", 1)[1] for n in evals if n.startswith("heldout_")} == set(split.HELD_OUT)
+    assert all("--base_seed" not in a for n, a in evals.items() if not n.startswith("screen"))
+    # the protocol plays one screened round's RGB model, after every screen
+    model = f"=dt:{five_dagger.workdir(five_dagger.PROTOCOL_ROUND)}#"
+    assert 1 <= five_dagger.PROTOCOL_ROUND <= len(five_dagger.ROUNDS)
+    assert all(model in a[1] and "_gray" not in a[1] for n, a in evals.items()
+               if not n.startswith("screen"))
+    names = [s["name"] for s in stages]
+    assert max(i for i, n in enumerate(names) if n.startswith("screen")) < names.index(
+        "eval_lighthouse") and stages[-1]["name"] == "report"

@@ -33,12 +33,20 @@ def workdir(n: int) -> str:
     return f"{multitrack.R}/drift_shipped_frozen" if n == 0 else f"{multitrack.R}/dagger_r{n}"
 
 
-def get_config(arg="zengarden_1"):
+def parse_round(arg: str, tracks=split.TRAIN, rounds: int | None = None) -> tuple[str, int]:
+    """(track, N) from a collection argument "<track>_<N>", N from 1 (to `rounds` if given);
+    ValueError saying what to give."""
     track, _, n = arg.rpartition("_")
-    if track not in split.TRAIN or not n.isdigit() or int(n) < 1:
-        raise ValueError(f"give <training track>_<round >= 1>, not {arg!r} (training tracks: "
-                         f"{', '.join(split.TRAIN)})")
-    n = int(n)
+    if (track not in tracks or not n.isdigit() or int(n) < 1
+            or (rounds is not None and int(n) > rounds)):
+        top = ">= 1" if rounds is None else f"1..{rounds}"
+        raise ValueError(f"give <training track>_<round {top}>, not {arg!r} (training tracks: "
+                         f"{', '.join(tracks)})")
+    return track, int(n)
+
+
+def get_config(arg="zengarden_1"):
+    track, n = parse_round(arg)
     config = collect_small.get_config()
     config.track = track
     config.store = store(track, n)
