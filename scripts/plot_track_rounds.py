@@ -15,35 +15,41 @@ imports the installed jaxkart (scripts/setup.sh installs it: pip install -e .).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from jaxkart import fileio
+from jaxkart import fileio, track_report
 
 
 def read_series(specs: list[str], tracks: list[str]) -> list[tuple[str, dict[str, dict]]]:
-    """[(label, {track: {"finish_rate", "vs_ai"}})]; ValueError with a one-line reason."""
+    """[(label, {track: {"finish_rate", "vs_ai"}})], from jaxkart.track_report's rows of each
+    series' evaluations; ValueError with a one-line reason."""
     out = []
     for spec in specs:
         label, eq, rest = spec.partition("=")
         evals, colon, controller = rest.rpartition(":")
         if not (eq and colon and label and evals and controller):
             raise ValueError(f"--series {spec!r}: give LABEL=EVALS_DIR:CONTROLLER")
-        cells = {}
+        try:
+            summaries = track_report.read_tracks(Path(evals))
+            missing = [t for t in tracks if t not in summaries]
+            if missing:
+                raise ValueError(f"no {missing[0]}/summary.json under {evals}: evaluate "
+                                 f"{missing[0]} into it first")
+            table = track_report.rows({t: summaries[t] for t in tracks}, set())
+        except SystemExit as error:
+            raise ValueError(str(error).removeprefix("error: ")) from None
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"cannot read the summary.json files under {evals} as "
+                             f"evaluations' ({error!r})") from None
+        cells = {r["track"]: {"finish_rate": r["finish_rate"], "vs_ai": r["vs_ai"]}
+                 for r in table if r["controller"] == controller}
         for track in tracks:
-            path = Path(evals) / track / "summary.json"
-            try:
-                table = {r["controller"]: r for r in json.loads(path.read_text())["table"]}
-            except (OSError, ValueError, KeyError, TypeError) as error:
-                raise ValueError(f"cannot read {path} as an evaluation's summary.json "
-                                 f"({error}); evaluate {track} into {evals} first") from None
-            if controller not in table or "ai" not in table:
-                raise ValueError(f"{path} has no {'ai' if controller in table else controller} "
-                                 f"row; it has {', '.join(table)}")
-            cells[track] = {"finish_rate": table[controller]["finish_rate"],
-                            "vs_ai": table[controller]["steps"]["median"]
-                            / table["ai"]["steps"]["median"]}
+            if track not in cells or cells[track]["vs_ai"] is None:
+                has = [r["controller"] for r in summaries[track]["table"]]
+                raise ValueError(f"{evals}/{track}/summary.json has no "
+                                 f"{'ai' if track in cells else controller} row; it has "
+                                 f"{', '.join(has)}")
         out.append((label, cells))
     return out
 

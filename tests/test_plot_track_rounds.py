@@ -19,9 +19,10 @@ def _run(*args):
 def _evals(root: Path, rows: dict[str, dict[str, tuple[float, float]]]) -> Path:
     for track, table in rows.items():
         (root / track).mkdir(parents=True)
-        (root / track / "summary.json").write_text(json.dumps({"protocol": {"track": track},
-            "table": [{"controller": name, "steps": {"median": median}, "finish_rate": rate}
-                      for name, (median, rate) in table.items()]}))
+        (root / track / "summary.json").write_text(json.dumps({
+            "protocol": {"track": track, "max_steps": 1000, "base_seed": 9000},
+            "table": [{"controller": name, "runs": 10, "steps": {"median": median},
+                       "finish_rate": rate} for name, (median, rate) in table.items()]}))
     return root
 
 

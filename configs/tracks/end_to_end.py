@@ -36,7 +36,8 @@ def _volume(name: str) -> dict:
     return stage
 
 
-def _evaluate(name: str, track: str, controllers: str, runs: int, out: str, *extra) -> dict:
+def evaluate_stage(name: str, track: str, controllers: str, runs: int, out: str,
+                   *extra) -> dict:
     return dict(name=name, run="evaluate",
                 args=["--controllers", controllers, "--track", track, "--runs", str(runs),
                       "--out", out, *extra])
@@ -61,12 +62,12 @@ def plan(tracks, stages_, r, init, tag="", include=None) -> list[dict]:
                                 store=stores, init_from=init))
         init = f"{r}/{stage}"
     screened = ",".join(f"{name}_{stage}=dt:{r}/{stage}{TARGET}" for stage, _ in stages_)
-    out += [_evaluate(f"screen{tag}_{t}", t, f"{baselines},{screened}", 10, f"{r}/screen/{t}",
+    out += [evaluate_stage(f"screen{tag}_{t}", t, f"{baselines},{screened}", 10, f"{r}/screen/{t}",
                       "--base_seed", "9000") for t in tracks]
-    out += [_evaluate(f"eval{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
+    out += [evaluate_stage(f"eval{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
             for t in tracks]
     # Tracks it never saw: the protocol alone (no screen: nothing is chosen on them).
-    out += [_evaluate(f"heldout{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
+    out += [evaluate_stage(f"heldout{tag}_{t}", t, f"{baselines},{model}", 20, f"{r}/eval/{t}")
             for t in HELD_OUT]
     return out + [dict(name=f"report{tag}", run="report", module="jaxkart.track_report",
                        args=["--evals", f"{r}/eval", "--out",

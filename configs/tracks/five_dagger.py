@@ -97,10 +97,9 @@ def train_round(n: int, gray: bool = False) -> dict:
                         init_from=workdir(n - 1, gray))
 
 
-def _evaluate(name: str, track: str, model: str, runs: int, out: str, *extra) -> dict:
-    return dict(name=name, run="evaluate",
-                args=["--controllers", f"coach,coach_drift,ai,{model}", "--track", track,
-                      "--runs", str(runs), "--out", out, *extra])
+def _evaluate(name: str, track: str, models: str, runs: int, out: str, *extra) -> dict:
+    return end_to_end.evaluate_stage(name, track, f"coach,coach_drift,ai,{models}", runs, out,
+                                     *extra)
 
 
 def stages():
