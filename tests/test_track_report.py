@@ -45,6 +45,29 @@ def test_the_report_tables_every_track_against_the_ai(tmp_path):
         track_report.main(["--evals", str(tmp_path / "out"), "--out", str(tmp_path / "x")])
 
 
+def test_quick_dagger_trains_its_base_from_the_shipped_dt_on_the_30_lap_stores():
+    from configs.tracks import collect, five_dagger, multitrack, quick_dagger
+
+    stages = experiment.load_stages("configs/tracks/quick_dagger.py")
+    names = [s["name"] for s in stages]
+    base = stages[names.index("b0")]
+    stores = [collect.store(t) for t in quick_dagger.TRACKS]  # collect.py's 30-lap stores
+    assert f"--config.data.store={','.join(stores)}" in base["args"]
+    assert f"--config.init_from={multitrack.SHIPPED}" in base["args"]
+    assert base["workdir"] == quick_dagger.workdir(0)
+    assert not any("upweight" in a for a in base["args"])
+    assert max(names.index(f"collect_{t}") for t in quick_dagger.TRACKS) < names.index("b0")
+    assert [stages[names.index(f"collect_{t}")]["config"] for t in quick_dagger.TRACKS] == [
+        f"configs/tracks/collect.py:{t}" for t in quick_dagger.TRACKS]
+    # its rounds' race seeds are none of five_dagger's (both plans' stores can sit side by side)
+    def seeds(config):
+        return {config.get_config(f"{t}_{n}").base_seed + i for t in config.TRACKS
+                for n in range(1, len(config.ROUNDS) + 1)
+                for i in range(sum(k for _, k in config.PLAN.groups))}
+    assert not seeds(quick_dagger) & seeds(five_dagger)
+    assert quick_dagger.PLAN.data != five_dagger.PLAN.data
+
+
 def test_the_report_says_how_its_evaluations_were_played(tmp_path):
     # a screen (10 runs on seeds 9000+) is not called the protocol
     for track in ("lighthouse", "zengarden"):
@@ -208,40 +231,46 @@ def test_dagger_rounds_chain_learners_and_seeds_on_the_training_tracks_only():
     assert f"--config.init_from={dagger.workdir(1)}" in stage["args"]
 
 
-def test_five_track_dagger_rounds_start_from_dt5_and_label_every_state_with_the_coach():
-    from configs.tracks import collect, evaluate_models, five_dagger, five_tracks, multitrack, split
+@pytest.mark.parametrize("plan, start", [("five_dagger", "runs/tracks/five_tracks/dt5"),
+                                         ("quick_dagger", "runs/tracks/quick_dagger/b0")])
+def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_coach(plan, start):
+    import importlib
 
-    stages = experiment.load_stages("configs/tracks/five_dagger.py")
+    from configs.tracks import evaluate_models, multitrack, split
+
+    config = importlib.import_module(f"configs.tracks.{plan}")
+    stages = experiment.load_stages(f"configs/tracks/{plan}.py")
     by_name = {s["name"]: s for s in stages}
-    # Round 1's learner is five_tracks.py's last model; each round mixes with the coach at
-    # 0.5 ** N in its first group and drives alone in its second, asked for the protocol's target.
-    first = five_dagger.get_config("candela_city_1")
+    # Round 1's learner is the plan's start (five_tracks.py's last model, quick_dagger's base);
+    # each round mixes with the coach at 0.5 ** N in its first group and drives alone in its
+    # second, asked for the protocol's target.
+    first = config.get_config("candela_city_1")
     mixed, alone = first.schedule
-    assert mixed["learner"] == alone["learner"] == f"dt:{five_tracks.R}/dt5"
+    assert mixed["learner"] == alone["learner"] == f"dt:{start}"
     assert (mixed["beta"], alone["beta"]) == (0.5, 0.0)
     assert mixed["target_per_metre"] == [evaluate_models.TARGET_PER_METRE]
-    assert mixed["perturb_max_steps"] == 15 and first.store == five_dagger.store("candela_city", 1)
+    assert mixed["perturb_max_steps"] == 15 and first.store == config.store("candela_city", 1)
     # Race seeds of every round and track are distinct and none an evaluation's or a screen's.
-    seeds = [five_dagger.get_config(f"{t}_{n}").base_seed + i for t in five_dagger.TRACKS
-             for n in range(1, len(five_dagger.ROUNDS) + 1)
-             for i in range(sum(k for _, k in five_dagger.GROUPS))]
+    seeds = [config.get_config(f"{t}_{n}").base_seed + i for t in config.TRACKS
+             for n in range(1, len(config.ROUNDS) + 1)
+             for i in range(sum(k for _, k in config.PLAN.groups))]
     assert len(set(seeds)) == len(seeds) and min(seeds) > 100_000
-    for bad in ("abyss_1", "candela_city_0", f"candela_city_{len(five_dagger.ROUNDS) + 1}"):
+    for bad in ("abyss_1", "candela_city_0", f"candela_city_{len(config.ROUNDS) + 1}"):
         with pytest.raises(ValueError, match="training track"):
-            five_dagger.get_config(bad)
+            config.get_config(bad)
     # Round N trains from round N-1 on the coach laps and rounds 1..N, those upweighted.
-    for n, (name, _) in enumerate(five_dagger.ROUNDS, 1):
+    for n, (name, _) in enumerate(config.ROUNDS, 1):
         args = by_name[name]["args"]
         stores = next(a for a in args if a.startswith("--config.data.store=")).split("=")[1]
-        rounds = [five_dagger.store(t, r) for r in range(1, n + 1) for t in five_dagger.TRACKS]
-        assert stores.split(",") == [collect.store(f"{t}_x5") for t in five_dagger.TRACKS] + rounds
-        assert f"--config.init_from={five_dagger.workdir(n - 1)}" in args
+        rounds = [config.store(t, r) for r in range(1, n + 1) for t in config.TRACKS]
+        assert stores.split(",") == [*config.PLAN.coach_stores, *rounds]
+        assert f"--config.init_from={config.workdir(n - 1)}" in args
         assert f"--config.data.upweight_stores={','.join(rounds)}" in args
         assert "--config.model.frozen_encoder=False" in args
         names = [s["name"] for s in stages]
-        collected = max(names.index(f"collect_{t}_{name}") for t in five_dagger.TRACKS)
+        collected = max(names.index(f"collect_{t}_{name}") for t in config.TRACKS)
         assert collected < names.index(name)
-        if n > five_dagger.GRAY_ROUNDS:
+        if n > config.PLAN.gray_rounds:
             assert f"{name}_gray" not in by_name
             continue
         assert names.index(name) < names.index(f"{name}_gray")
@@ -250,18 +279,18 @@ def test_five_track_dagger_rounds_start_from_dt5_and_label_every_state_with_the_
         assert multitrack.GRAY in gray and multitrack.GRAY not in args
         assert [a for a in gray if "grayscale" not in a and "init_from" not in a] == [
             a for a in args if "init_from" not in a]
-        assert f"--config.init_from={five_dagger.workdir(n - 1, gray=n > 1)}" in gray
+        assert f"--config.init_from={config.workdir(n - 1, gray=n > 1)}" in gray
     # Screens on seeds 9000+ of the training tracks only; the held-out tracks see the protocol.
     evals = {n: s["args"] for n, s in by_name.items() if s["run"] == "evaluate"}
     assert {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen")} == set(
-        five_dagger.TRACKS) and set(five_dagger.TRACKS) <= set(split.TRAIN)
+        config.TRACKS) and set(config.TRACKS) <= set(split.TRAIN)
     assert all(a[a.index("--base_seed") + 1] == "9000" for n, a in evals.items()
                if n.startswith("screen"))
     assert {n.split("_", 1)[1] for n in evals if n.startswith("heldout_")} == set(split.HELD_OUT)
     assert all("--base_seed" not in a for n, a in evals.items() if not n.startswith("screen"))
     # the protocol plays one screened round's RGB model, after every screen
-    model = f"=dt:{five_dagger.workdir(five_dagger.PROTOCOL_ROUND)}#"
-    assert 1 <= five_dagger.PROTOCOL_ROUND <= len(five_dagger.ROUNDS)
+    model = f"=dt:{config.workdir(config.PROTOCOL_ROUND)}#"
+    assert 1 <= config.PROTOCOL_ROUND <= len(config.ROUNDS)
     assert all(model in a[1] and "_gray" not in a[1] for n, a in evals.items()
                if not n.startswith("screen"))
     names = [s["name"] for s in stages]

@@ -1,0 +1,50 @@
+"""The five-track DT in one session: 30 coach laps per track, the shipped lighthouse DT trained
+on them end to end, then DAgger rounds (rounds.py) from it.
+
+    python -m jaxkart.experiment configs/tracks/quick_dagger.py
+    python collect.py --config configs/tracks/quick_dagger.py:candela_city_1   # one track, round 1
+
+Why: five_dagger.py's `d2` (lighthouse, zengarden, snowtuxpeak and fortmagma 95-100 % finished
+below the AI) came at the end of 7,200 training steps over 750 coach laps and two rounds: about
+five hours of this 2-core machine from nothing, more than a session, and a new machine starts
+without runs/ or data/. Here the coach laps are collect.py's 30 a track (its `<track>` stores,
+a fifth of `_x5`'s), BASE trains the shipped DT (multitrack.SHIPPED) on them, and the rounds
+start from BASE: the DT's own states, labelled by the coach, in place of most coach laps and
+of the three-stage chain. Race seeds of the rounds: SEED + 1000 * (the track's index in
+split.TRAIN) + 100 N + i, which no evaluation, screen or other store uses.
+Then screens (race seeds 9000+, 10 runs a track), the protocol for the round the screens pick
+(PROTOCOL_ROUND) on the training tracks and every held-out track, and the report
+(results/tracks/quick_dagger).
+"""
+
+from configs.tracks import five_tracks, multitrack, rounds, volume
+
+TRACKS = five_tracks.TRACKS  # lighthouse, zengarden, snowtuxpeak, candela_city, fortmagma
+R = "runs/tracks/quick_dagger"
+BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped DT
+ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000))
+PROTOCOL_ROUND = 2
+COACH_STORES = rounds.coach_stores(TRACKS)
+PLAN = rounds.Rounds(config="configs/tracks/quick_dagger.py", tracks=TRACKS, r=R,
+                     data="data/tracks_quick_dagger", start=f"{R}/{BASE[0]}",
+                     coach_stores=COACH_STORES, rounds=ROUNDS, seed=6_000_000, label="quick")
+store, workdir, train_round = PLAN.store, PLAN.workdir, PLAN.train_round
+
+
+def get_config(arg="candela_city_1"):
+    return PLAN.collect_config(arg)
+
+
+def base() -> dict:
+    return volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
+                        "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
+                        workdir=PLAN.start, store=",".join(COACH_STORES),
+                        init_from=multitrack.SHIPPED)
+
+
+def stages():
+    collects = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
+                for t in TRACKS]
+    return (collects + [base()] + PLAN.round_stages()
+            + PLAN.protocol_stages(PROTOCOL_ROUND, "DriftModel_5tracks_quick",
+                                   "results/tracks/quick_dagger"))

@@ -1,0 +1,117 @@
+"""DAgger rounds on several training tracks, end to end, as one plan a config file instantiates
+(five_dagger.py, quick_dagger.py): its collections, trainings, screens, protocol and report.
+
+Round N on a training track: `groups`' laps driven by round N-1's DT (round 0: `start`), the
+coach acting instead with probability 0.5 ** N at each step in a group called "mixed"
+(DAgger's geometric schedule) and never in one called "alone" (the DT's own states, where it
+fails: recovery labels), from the protocol's start perturbation (up to 15 steps), asked for the
+protocol's target (evaluate_models.TARGET_PER_METRE times the track's length). The coach's
+action is every step's label. Race seeds `seed` + 1000 * (the track's index in split.TRAIN) +
+100 N + i. Round N's model (<r>/<round name>): round N-1's, trained on end to end
+(volume.END_TO_END: batch 8, lr 1e-4 cosine, the coach's steer as labels) on `coach_stores`
+and every round's laps up to N, those `upweight` times each; in the first `gray_rounds` rounds
+also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-1's twin, round
+0's RGB stem summed over the colours).
+"""
+
+import dataclasses
+
+from configs import collect_small
+from configs.tracks import collect, dagger, end_to_end, evaluate_models, multitrack, split, volume
+
+BASELINES = "coach,coach_drift,ai"
+
+
+@dataclasses.dataclass(frozen=True)
+class Rounds:
+    config: str  # the config file whose get_config("<track>_<N>") is collect_config's
+    tracks: tuple[str, ...]
+    r: str  # the runs directory: models, screens, evaluations
+    data: str  # the rounds' stores: <data>/r<N>/<track>
+    start: str  # round 0's learner (a training workdir)
+    coach_stores: tuple[str, ...]  # every round trains on these too
+    rounds: tuple[tuple[str, int], ...]  # each round's model: name, training steps
+    seed: int
+    label: str  # the screens' rows: DriftModel_<label>_<round name>[_gray]
+    groups: tuple[tuple[str, int], ...] = (("mixed", 5), ("alone", 5))
+    upweight: int = 3
+    gray_rounds: int = 0
+    max_steps: int = 1200  # above every training track's time limit (candela_city's 1,051)
+
+    def store(self, track: str, n: int) -> str:
+        return f"{self.data}/r{n}/{track}"
+
+    def workdir(self, n: int, gray: bool = False) -> str:
+        if n == 0:
+            return self.start
+        if gray and n > self.gray_rounds:
+            raise ValueError(f"round {n} has no grayscale twin (gray rounds: 1..{self.gray_rounds})")
+        return f"{self.r}/{self.rounds[n - 1][0]}" + ("_gray" if gray else "")
+
+    def collect_config(self, arg: str):
+        """collect.py's config for "<track>_<N>": round N's laps on that track."""
+        track, n = dagger.parse_round(arg, self.tracks, len(self.rounds))
+        config = collect_small.get_config()
+        config.track = track
+        config.store = self.store(track, n)
+        config.base_seed = self.seed + 1000 * split.TRAIN.index(track) + 100 * n
+        config.max_steps = self.max_steps
+        beta = {"mixed": 0.5 ** n, "alone": 0.0}
+        config.schedule = [dict(controller="learner", learner=f"dt:{self.workdir(n - 1)}",
+                                beta=beta[group], drift=True,
+                                target_per_metre=[evaluate_models.TARGET_PER_METRE],
+                                perturb_max_steps=15, round=n, episodes=episodes)
+                           for group, episodes in self.groups]
+        return config
+
+    def train_round(self, n: int, gray: bool = False) -> dict:
+        """Round n's model; `gray`: its grayscale twin."""
+        rounds = [self.store(t, k) for k in range(1, n + 1) for t in self.tracks]
+        name, steps = self.rounds[n - 1]
+        return volume.train(name + ("_gray" if gray else ""), *volume.END_TO_END,
+                            *([multitrack.GRAY] if gray else []),
+                            f"--config.train.steps={steps}", "--config.train.eval_every=250",
+                            "--config.train.checkpoint_every=100",
+                            f"--config.data.upweight={self.upweight}",
+                            "--config.data.upweight_fraction=1.0",
+                            f"--config.data.upweight_stores={','.join(rounds)}",
+                            workdir=self.workdir(n, gray),
+                            store=",".join([*self.coach_stores, *rounds]),
+                            init_from=self.workdir(n - 1, gray))
+
+    def evaluate(self, name: str, track: str, models: str, runs: int, out: str, *extra) -> dict:
+        return end_to_end.evaluate_stage(name, track, f"{BASELINES},{models}", runs, out, *extra)
+
+    def round_stages(self) -> list[dict]:
+        """Every round's collections, model(s) and screens (race seeds 9000+, 10 runs a track,
+        every round so far, RGB and gray, in one table per track: an evaluation rerun with a
+        controller more plays only that one)."""
+        out = []
+        for n, (name, _) in enumerate(self.rounds, 1):
+            out += [dict(name=f"collect_{t}_{name}", run="collect",
+                         config=f"{self.config}:{t}_{n}") for t in self.tracks]
+            out += [self.train_round(n)] + ([self.train_round(n, gray=True)]
+                                            if n <= self.gray_rounds else [])
+            models = ",".join(
+                f"DriftModel_{self.label}_{m}{g}=dt:{self.workdir(k, bool(g))}{end_to_end.TARGET}"
+                for k, (m, _) in enumerate(self.rounds[:n], 1)
+                for g in ("", "_gray")[:1 + (k <= self.gray_rounds)])
+            out += [self.evaluate(f"screen_{name}_{t}", t, models, 10, f"{self.r}/screen/{t}",
+                                  "--base_seed", "9000") for t in self.tracks]
+        return out
+
+    def protocol_stages(self, n: int, row: str, report: str) -> list[dict]:
+        """Round n's RGB model as `row` on the protocol (20 runs, seeds 1234+, beside the coaches
+        and the AI) on the training tracks, then on every held-out track, then the report."""
+        model = f"{row}=dt:{self.workdir(n)}{end_to_end.TARGET}"
+        out = [self.evaluate(f"eval_{t}", t, model, 20, f"{self.r}/eval/{t}") for t in self.tracks]
+        out += [self.evaluate(f"heldout_{t}", t, model, 20, f"{self.r}/eval/{t}")
+                for t in end_to_end.HELD_OUT]
+        return out + [dict(name="report", run="report", module="jaxkart.track_report",
+                           args=["--evals", f"{self.r}/eval", "--out", report,
+                                 "--train", ",".join(self.tracks)])]
+
+
+def coach_stores(tracks, suffix: str = "") -> tuple[str, ...]:
+    """collect.py's stores of `tracks` (`suffix` "_x5": the 150-lap ones)."""
+    return tuple(collect.store(f"{t}{suffix}") for t in tracks)
