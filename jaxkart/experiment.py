@@ -12,6 +12,9 @@ An experiment file defines `stages()`, a list of dicts:
     dict(name=..., run="evaluate", args=[...evaluate.py flags...])
     dict(name=..., run="report", module="jaxkart.<module>", args=[...])  (python -m; it
         reads what earlier stages wrote, so it reruns every time)
+Any stage may name `skip_if`, a path from the repository root: where it exists, the stage is
+done and does not run (a training whose exported model is committed, on a machine that has
+lost runs/, is not trained again).
 Each stage runs the project's own command (collect.py, train.py, evaluate.py) in a child
 process; each of those resumes where it stopped, so rerunning the experiment after a kill
 continues it, and a finished stage costs only its check. The first failing stage stops the
@@ -71,6 +74,9 @@ def load_stages(path: str | Path) -> list[dict]:
         for key in needed:
             if key not in stage:
                 raise ExperimentError(f"{path}: stage {name} ({run}) needs {key!r}")
+        if not isinstance(stage.get("skip_if", ""), str):
+            raise ExperimentError(f"{path}: stage {name}: skip_if must be a path, not "
+                                  f"{stage['skip_if']!r}")
     return stages
 
 
@@ -159,6 +165,10 @@ def main(argv=None) -> int:
     for i, stage in enumerate(stages):
         cmd = command(stage)
         line = shlex.join(["python", *cmd[1:]])
+        if stage.get("skip_if") and (ROOT / stage["skip_if"]).exists():
+            print(f"== [{i + 1}/{len(stages)}] {stage['name']}: done ({stage['skip_if']} exists)",
+                  flush=True)
+            continue
         if args.dry_run:
             print(line)
             continue

@@ -1034,3 +1034,24 @@ def test_session_33s_dd_variant_adds_the_driftmodels_final_laps_to_the_dm_traini
         f"FullModel_acc_top_c{n}_dd_s{seed}" for seed in (0, 1, 2)]
     assert all(r.split("=", 1)[1].startswith(f"dt:{e2e_top.dd_workdir(seed)}#target=300#hold=16")
                for seed, r in zip((0, 1, 2), rows[4:], strict=True))
+
+
+def test_a_stage_whose_skip_if_path_exists_does_not_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(experiment, "LOCK_DIR", tmp_path / "locks")
+    monkeypatch.setattr(experiment, "TIMES_FILE", tmp_path / "times.jsonl")
+    monkeypatch.setattr(experiment, "ROOT", tmp_path)
+    (tmp_path / "exported").mkdir()
+    plan = tmp_path / "plan.py"
+    plan.write_text(
+        "def stages():\n"
+        "    return [dict(name='done', run='report', module='jaxkart.x', skip_if='exported'),\n"
+        "            dict(name='todo', run='report', module='jaxkart.y', skip_if='missing'),\n"
+        "            dict(name='plain', run='report', module='jaxkart.z')]\n")
+    ran = []
+    monkeypatch.setattr(experiment.subprocess, "call", lambda cmd, cwd: ran.append(cmd[2]) or 0)
+    assert experiment.main([str(plan)]) == 0
+    assert ran == ["jaxkart.y", "jaxkart.z"]
+    plan.write_text("def stages():\n"
+                    "    return [dict(name='a', run='report', module='jaxkart.x', skip_if=1)]\n")
+    with pytest.raises(experiment.ExperimentError, match="skip_if must be a path"):
+        experiment.load_stages(plan)

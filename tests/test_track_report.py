@@ -54,7 +54,20 @@ def test_quick_dagger_trains_its_base_from_the_shipped_dt_on_the_30_lap_stores()
     stores = [collect.store(t) for t in quick_dagger.TRACKS]  # collect.py's 30-lap stores
     assert f"--config.data.store={','.join(stores)}" in base["args"]
     assert f"--config.init_from={multitrack.SHIPPED}" in base["args"]
-    assert base["workdir"] == quick_dagger.workdir(0)
+    # every model is exported as soon as it is trained, and read from there; a training whose
+    # export exists is done (committed exports carry the plan over to a new machine)
+    assert base["workdir"] == f"{quick_dagger.R}/b0"
+    assert base["skip_if"] == f"{quick_dagger.workdir(0)}/model.json"
+    for n, (name, _) in [(0, ("b0", 0)), *enumerate(quick_dagger.ROUNDS, 1)]:
+        train, export = stages[names.index(name)], stages[names.index(name) + 1]
+        model = quick_dagger.PLAN.model(n)
+        assert model.startswith(quick_dagger.EXPORTS + "/") and model != train["workdir"]
+        assert export["module"] == "jaxkart.export" and export["args"][:2] == [train["workdir"],
+                                                                               model]
+        assert train["skip_if"] == export["skip_if"] == f"{model}/model.json"
+        if n:
+            assert f"dt:{quick_dagger.PLAN.model(n - 1)}" == quick_dagger.get_config(
+                f"zengarden_{n}").schedule[0]["learner"]
     assert not any("upweight" in a for a in base["args"])
     assert max(names.index(f"collect_{t}") for t in quick_dagger.TRACKS) < names.index("b0")
     assert [stages[names.index(f"collect_{t}")]["config"] for t in quick_dagger.TRACKS] == [
@@ -232,7 +245,7 @@ def test_dagger_rounds_chain_learners_and_seeds_on_the_training_tracks_only():
 
 
 @pytest.mark.parametrize("plan, start", [("five_dagger", "runs/tracks/five_tracks/dt5"),
-                                         ("quick_dagger", "runs/tracks/quick_dagger/b0")])
+                                         ("quick_dagger", "results/tracks/quick_dagger/models/b0")])
 def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_coach(plan, start):
     import importlib
 
@@ -264,7 +277,7 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
         stores = next(a for a in args if a.startswith("--config.data.store=")).split("=")[1]
         rounds = [config.store(t, r) for r in range(1, n + 1) for t in config.TRACKS]
         assert stores.split(",") == [*config.PLAN.coach_stores, *rounds]
-        assert f"--config.init_from={config.workdir(n - 1)}" in args
+        assert f"--config.init_from={config.PLAN.model(n - 1)}" in args
         assert f"--config.data.upweight_stores={','.join(rounds)}" in args
         assert "--config.model.frozen_encoder=False" in args
         names = [s["name"] for s in stages]
@@ -279,7 +292,7 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
         assert multitrack.GRAY in gray and multitrack.GRAY not in args
         assert [a for a in gray if "grayscale" not in a and "init_from" not in a] == [
             a for a in args if "init_from" not in a]
-        assert f"--config.init_from={config.workdir(n - 1, gray=n > 1)}" in gray
+        assert f"--config.init_from={config.PLAN.model(n - 1, gray=n > 1)}" in gray
     # Screens on seeds 9000+ of the training tracks only; the held-out tracks see the protocol.
     evals = {n: s["args"] for n, s in by_name.items() if s["run"] == "evaluate"}
     assert {a[a.index("--track") + 1] for n, a in evals.items() if n.startswith("screen")} == set(
@@ -289,7 +302,7 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
     assert {n.split("_", 1)[1] for n in evals if n.startswith("heldout_")} == set(split.HELD_OUT)
     assert all("--base_seed" not in a for n, a in evals.items() if not n.startswith("screen"))
     # the protocol plays one screened round's RGB model, after every screen
-    model = f"=dt:{config.workdir(config.PROTOCOL_ROUND)}#"
+    model = f"=dt:{config.PLAN.model(config.PROTOCOL_ROUND)}#"
     assert 1 <= config.PROTOCOL_ROUND <= len(config.ROUNDS)
     assert all(model in a[1] and "_gray" not in a[1] for n, a in evals.items()
                if not n.startswith("screen"))

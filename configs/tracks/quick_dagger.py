@@ -14,7 +14,8 @@ of the three-stage chain. Race seeds of the rounds: SEED + 1000 * (the track's i
 split.TRAIN) + 100 N + i, which no evaluation, screen or other store uses.
 Then screens (race seeds 9000+, 10 runs a track), the protocol for the round the screens pick
 (PROTOCOL_ROUND) on the training tracks and every held-out track, and the report
-(results/tracks/quick_dagger).
+(results/tracks/quick_dagger). Each model is exported to EXPORTS as soon as it is trained and
+read from there (rounds.py), so that, committed, they carry the plan over to a new machine.
 """
 
 from configs.tracks import five_tracks, multitrack, rounds, volume
@@ -25,9 +26,11 @@ BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped 
 ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000))
 PROTOCOL_ROUND = 2
 COACH_STORES = rounds.coach_stores(TRACKS)
+EXPORTS = "results/tracks/quick_dagger/models"  # committed: a new machine trains only what is not
 PLAN = rounds.Rounds(config="configs/tracks/quick_dagger.py", tracks=TRACKS, r=R,
-                     data="data/tracks_quick_dagger", start=f"{R}/{BASE[0]}",
-                     coach_stores=COACH_STORES, rounds=ROUNDS, seed=6_000_000, label="quick")
+                     data="data/tracks_quick_dagger", start=f"{EXPORTS}/{BASE[0]}",
+                     coach_stores=COACH_STORES, rounds=ROUNDS, seed=6_000_000, label="quick",
+                     exports=EXPORTS)
 store, workdir, train_round = PLAN.store, PLAN.workdir, PLAN.train_round
 
 
@@ -35,16 +38,20 @@ def get_config(arg="candela_city_1"):
     return PLAN.collect_config(arg)
 
 
-def base() -> dict:
-    return volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
-                        "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-                        workdir=PLAN.start, store=",".join(COACH_STORES),
-                        init_from=multitrack.SHIPPED)
+def base() -> list[dict]:
+    """BASE's training from the shipped DT on the coach stores, and its export (PLAN.start)."""
+    workdir = f"{R}/{BASE[0]}"
+    stage = volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
+                         "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
+                         workdir=workdir, store=",".join(COACH_STORES),
+                         init_from=multitrack.SHIPPED)
+    return [{**stage, "skip_if": f"{PLAN.start}/model.json"},
+            *PLAN.export_stage(workdir, f"DriftModel_quick_{BASE[0]}")]
 
 
 def stages():
     collects = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
                 for t in TRACKS]
-    return (collects + [base()] + PLAN.round_stages()
+    return (collects + base() + PLAN.round_stages()
             + PLAN.protocol_stages(PROTOCOL_ROUND, "DriftModel_5tracks_quick",
                                    "results/tracks/quick_dagger"))

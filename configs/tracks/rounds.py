@@ -12,9 +12,15 @@ action is every step's label. Race seeds `seed` + 1000 * (the track's index in s
 and every round's laps up to N, those `upweight` times each; in the first `gray_rounds` rounds
 also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-1's twin, round
 0's RGB stem summed over the colours).
+With `exports` set, each model is exported (jaxkart.export: its best checkpoint's parameters,
+about 6 MB) to <exports>/<name> as soon as it is trained, and every later stage reads it from
+there; a training whose export exists is done. Committed, the exports carry a plan over to a
+machine that has lost runs/ and data/: the rerun command collects the rounds' stores again (the
+same frames from the same models and seeds) and trains only what has no export.
 """
 
 import dataclasses
+from pathlib import Path
 
 from configs import collect_small
 from configs.tracks import collect, dagger, end_to_end, evaluate_models, multitrack, split, volume
@@ -28,7 +34,7 @@ class Rounds:
     tracks: tuple[str, ...]
     r: str  # the runs directory: models, screens, evaluations
     data: str  # the rounds' stores: <data>/r<N>/<track>
-    start: str  # round 0's learner (a training workdir)
+    start: str  # round 0's learner (a training workdir or an export)
     coach_stores: tuple[str, ...]  # every round trains on these too
     rounds: tuple[tuple[str, int], ...]  # each round's model: name, training steps
     seed: int
@@ -37,6 +43,7 @@ class Rounds:
     upweight: int = 3
     gray_rounds: int = 0
     max_steps: int = 1200  # above every training track's time limit (candela_city's 1,051)
+    exports: str = ""  # where each trained model is exported and read from ("": its workdir)
 
     def store(self, track: str, n: int) -> str:
         return f"{self.data}/r{n}/{track}"
@@ -48,6 +55,19 @@ class Rounds:
             raise ValueError(f"round {n} has no grayscale twin (gray rounds: 1..{self.gray_rounds})")
         return f"{self.r}/{self.rounds[n - 1][0]}" + ("_gray" if gray else "")
 
+    def model(self, n: int, gray: bool = False) -> str:
+        """Where later stages read round n's model: its export, or its workdir."""
+        workdir = self.workdir(n, gray)
+        return f"{self.exports}/{Path(workdir).name}" if self.exports and n else workdir
+
+    def export_stage(self, workdir: str, row: str) -> list[dict]:
+        """[] without exports; else the stage that exports `workdir`'s best checkpoint."""
+        if not self.exports:
+            return []
+        out = f"{self.exports}/{Path(workdir).name}"
+        return [dict(name=f"export_{Path(workdir).name}", run="report", module="jaxkart.export",
+                     args=[workdir, out, "--name", row], skip_if=f"{out}/model.json")]
+
     def collect_config(self, arg: str):
         """collect.py's config for "<track>_<N>": round N's laps on that track."""
         track, n = dagger.parse_round(arg, self.tracks, len(self.rounds))
@@ -57,7 +77,7 @@ class Rounds:
         config.base_seed = self.seed + 1000 * split.TRAIN.index(track) + 100 * n
         config.max_steps = self.max_steps
         beta = {"mixed": 0.5 ** n, "alone": 0.0}
-        config.schedule = [dict(controller="learner", learner=f"dt:{self.workdir(n - 1)}",
+        config.schedule = [dict(controller="learner", learner=f"dt:{self.model(n - 1)}",
                                 beta=beta[group], drift=True,
                                 target_per_metre=[evaluate_models.TARGET_PER_METRE],
                                 perturb_max_steps=15, round=n, episodes=episodes)
@@ -68,7 +88,7 @@ class Rounds:
         """Round n's model; `gray`: its grayscale twin."""
         rounds = [self.store(t, k) for k in range(1, n + 1) for t in self.tracks]
         name, steps = self.rounds[n - 1]
-        return volume.train(name + ("_gray" if gray else ""), *volume.END_TO_END,
+        stage = volume.train(name + ("_gray" if gray else ""), *volume.END_TO_END,
                             *([multitrack.GRAY] if gray else []),
                             f"--config.train.steps={steps}", "--config.train.eval_every=250",
                             "--config.train.checkpoint_every=100",
@@ -77,7 +97,10 @@ class Rounds:
                             f"--config.data.upweight_stores={','.join(rounds)}",
                             workdir=self.workdir(n, gray),
                             store=",".join([*self.coach_stores, *rounds]),
-                            init_from=self.workdir(n - 1, gray))
+                            init_from=self.model(n - 1, gray))
+        if self.exports:
+            stage["skip_if"] = f"{self.model(n, gray)}/model.json"
+        return stage
 
     def evaluate(self, name: str, track: str, models: str, runs: int, out: str, *extra) -> dict:
         return end_to_end.evaluate_stage(name, track, f"{BASELINES},{models}", runs, out, *extra)
@@ -90,10 +113,11 @@ class Rounds:
         for n, (name, _) in enumerate(self.rounds, 1):
             out += [dict(name=f"collect_{t}_{name}", run="collect",
                          config=f"{self.config}:{t}_{n}") for t in self.tracks]
-            out += [self.train_round(n)] + ([self.train_round(n, gray=True)]
-                                            if n <= self.gray_rounds else [])
+            for gray in (False, True)[:1 + (n <= self.gray_rounds)]:
+                out += [self.train_round(n, gray)] + self.export_stage(
+                    self.workdir(n, gray), f"DriftModel_{self.label}_{name}" + "_gray" * gray)
             models = ",".join(
-                f"DriftModel_{self.label}_{m}{g}=dt:{self.workdir(k, bool(g))}{end_to_end.TARGET}"
+                f"DriftModel_{self.label}_{m}{g}=dt:{self.model(k, bool(g))}{end_to_end.TARGET}"
                 for k, (m, _) in enumerate(self.rounds[:n], 1)
                 for g in ("", "_gray")[:1 + (k <= self.gray_rounds)])
             out += [self.evaluate(f"screen_{name}_{t}", t, models, 10, f"{self.r}/screen/{t}",
@@ -103,7 +127,7 @@ class Rounds:
     def protocol_stages(self, n: int, row: str, report: str) -> list[dict]:
         """Round n's RGB model as `row` on the protocol (20 runs, seeds 1234+, beside the coaches
         and the AI) on the training tracks, then on every held-out track, then the report."""
-        model = f"{row}=dt:{self.workdir(n)}{end_to_end.TARGET}"
+        model = f"{row}=dt:{self.model(n)}{end_to_end.TARGET}"
         out = [self.evaluate(f"eval_{t}", t, model, 20, f"{self.r}/eval/{t}") for t in self.tracks]
         out += [self.evaluate(f"heldout_{t}", t, model, 20, f"{self.r}/eval/{t}")
                 for t in end_to_end.HELD_OUT]
