@@ -65,6 +65,7 @@ def test_quick_dagger_trains_its_base_from_the_shipped_dt_on_the_30_lap_stores()
         assert export["module"] == "jaxkart.export" and export["args"][:2] == [train["workdir"],
                                                                                model]
         assert train["skip_if"] == export["skip_if"] == f"{model}/model.json"
+        assert set(quick_dagger.TRAIN_ARGS) <= set(train["args"])
         if n:
             assert f"dt:{quick_dagger.PLAN.model(n - 1)}" == quick_dagger.get_config(
                 f"zengarden_{n}").schedule[0]["learner"]

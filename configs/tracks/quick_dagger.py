@@ -25,12 +25,15 @@ R = "runs/tracks/quick_dagger"
 BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped DT
 ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000))
 PROTOCOL_ROUND = 2
+# 5 % of the episodes validate (the default 20 % would keep 30 of the 150 coach laps and 10 of a
+# round's 50 from training; 20 validation batches are all a validation reads anyway)
+TRAIN_ARGS = ("--config.data.val_fraction=0.05",)
 COACH_STORES = rounds.coach_stores(TRACKS)
 EXPORTS = "results/tracks/quick_dagger/models"  # committed: a new machine trains only what is not
 PLAN = rounds.Rounds(config="configs/tracks/quick_dagger.py", tracks=TRACKS, r=R,
                      data="data/tracks_quick_dagger", start=f"{EXPORTS}/{BASE[0]}",
                      coach_stores=COACH_STORES, rounds=ROUNDS, seed=6_000_000, label="quick",
-                     exports=EXPORTS)
+                     exports=EXPORTS, train_args=TRAIN_ARGS)
 store, workdir, train_round = PLAN.store, PLAN.workdir, PLAN.train_round
 
 
@@ -43,7 +46,7 @@ def base() -> list[dict]:
     workdir = f"{R}/{BASE[0]}"
     stage = volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
                          "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-                         workdir=workdir, store=",".join(COACH_STORES),
+                         *TRAIN_ARGS, workdir=workdir, store=",".join(COACH_STORES),
                          init_from=multitrack.SHIPPED)
     return [{**stage, "skip_if": f"{PLAN.start}/model.json"},
             *PLAN.export_stage(workdir, f"DriftModel_quick_{BASE[0]}")]

@@ -44,6 +44,7 @@ class Rounds:
     gray_rounds: int = 0
     max_steps: int = 1200  # above every training track's time limit (candela_city's 1,051)
     exports: str = ""  # where each trained model is exported and read from ("": its workdir)
+    train_args: tuple[str, ...] = ()  # more flags of every round's training
 
     def store(self, track: str, n: int) -> str:
         return f"{self.data}/r{n}/{track}"
@@ -95,7 +96,7 @@ class Rounds:
                             f"--config.data.upweight={self.upweight}",
                             "--config.data.upweight_fraction=1.0",
                             f"--config.data.upweight_stores={','.join(rounds)}",
-                            workdir=self.workdir(n, gray),
+                            *self.train_args, workdir=self.workdir(n, gray),
                             store=",".join([*self.coach_stores, *rounds]),
                             init_from=self.model(n - 1, gray))
         if self.exports:
