@@ -23,7 +23,7 @@ from configs.tracks import five_tracks, multitrack, rounds, volume
 TRACKS = five_tracks.TRACKS  # lighthouse, zengarden, snowtuxpeak, candela_city, fortmagma
 R = "runs/tracks/quick_dagger"
 BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped DT
-ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000))
+ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000), ("q4", 1000))
 PROTOCOL_ROUND = 2
 # 5 % of the episodes validate (the default 20 % would keep 30 of the 150 coach laps and 10 of a
 # round's 50 from training; 20 validation batches are all a validation reads anyway)
