@@ -24,7 +24,9 @@ TRACKS = five_tracks.TRACKS  # lighthouse, zengarden, snowtuxpeak, candela_city,
 R = "runs/tracks/quick_dagger"
 BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped DT
 ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000), ("q4", 1000))
-PROTOCOL_ROUND = 2
+# The round whose model plays the protocol, picked on the screens alone (session 35: q3 finished
+# 39 of 50 screened laps, q4 38, q2 35; none of them all of fortmagma's and candela_city's).
+PROTOCOL_ROUND = 3
 # 5 % of the episodes validate (the default 20 % would keep 30 of the 150 coach laps and 10 of a
 # round's 50 from training; 20 validation batches are all a validation reads anyway)
 TRAIN_ARGS = ("--config.data.val_fraction=0.05",)
