@@ -15,8 +15,8 @@ also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-
 With `exports` set, each model is exported (jaxkart.export: its best checkpoint's parameters,
 about 6 MB) to <exports>/<name> as soon as it is trained, and every later stage reads it from
 there; a training whose export exists is done. Committed, the exports carry a plan over to a
-machine that has lost runs/ and data/: the rerun command collects the rounds' stores again (the
-same frames from the same models and seeds) and trains only what has no export.
+machine that has lost runs/ and data/: the rerun command collects the rounds' stores again (from
+the same models and seeds) and trains only what has no export.
 """
 
 import dataclasses
