@@ -42,7 +42,7 @@ PLAN = rounds.Rounds(config="configs/tracks/five_dagger.py", tracks=TRACKS, r=R,
                      coach_stores=rounds.coach_stores(TRACKS, "_x5"), rounds=ROUNDS,
                      seed=5_000_000, label="5tracks", groups=GROUPS, upweight=3,
                      gray_rounds=GRAY_ROUNDS)
-store, workdir, train_round = PLAN.store, PLAN.workdir, PLAN.train_round
+store, workdir = PLAN.store, PLAN.workdir
 
 
 def get_config(arg="candela_city_1"):

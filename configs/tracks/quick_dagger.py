@@ -36,7 +36,7 @@ PLAN = rounds.Rounds(config="configs/tracks/quick_dagger.py", tracks=TRACKS, r=R
                      data="data/tracks_quick_dagger", start=f"{EXPORTS}/{BASE[0]}",
                      coach_stores=COACH_STORES, rounds=ROUNDS, seed=6_000_000, label="quick",
                      exports=EXPORTS, train_args=TRAIN_ARGS)
-store, workdir, train_round = PLAN.store, PLAN.workdir, PLAN.train_round
+store, workdir = PLAN.store, PLAN.workdir
 
 
 def get_config(arg="candela_city_1"):
