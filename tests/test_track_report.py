@@ -302,11 +302,17 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
                if n.startswith("screen"))
     assert {n.split("_", 1)[1] for n in evals if n.startswith("heldout_")} == set(split.HELD_OUT)
     assert all("--base_seed" not in a for n, a in evals.items() if not n.startswith("screen"))
-    # the protocol plays one screened round's RGB model, after every screen
-    model = f"=dt:{config.PLAN.model(config.PROTOCOL_ROUND)}#"
-    assert 1 <= config.PROTOCOL_ROUND <= len(config.ROUNDS)
-    assert all(model in a[1] and "_gray" not in a[1] for n, a in evals.items()
-               if not n.startswith("screen"))
+    # the protocol plays the picked rounds' RGB models, each under its own row, after every screen
+    picks = config.PROTOCOL_ROUNDS
+    assert picks and all(1 <= n <= len(config.ROUNDS) for n, _ in picks)
+    for n, a in evals.items():
+        if not n.startswith("screen"):
+            controllers = a[a.index("--controllers") + 1].split(",")
+            models = [c for c in controllers if "=dt:" in c]
+            assert [m.split("=dt:")[1].split("#")[0] for m in models] == [
+                config.PLAN.model(k) for k, _ in picks]
+            assert [m.split("=")[0] for m in models] == [row for _, row in picks]
+            assert len(set(controllers)) == len(controllers) and "_gray" not in a[1]
     names = [s["name"] for s in stages]
     assert max(i for i, n in enumerate(names) if n.startswith("screen")) < names.index(
         "eval_lighthouse") and stages[-1]["name"] == "report"

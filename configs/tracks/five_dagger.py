@@ -21,7 +21,7 @@ laps and every round's laps up to N, those UPWEIGHT times each; and in the first
 rounds its grayscale twin (R/dN_gray: the same data and steps, from round N-1's twin, round 0's
 RGB stem summed over the colours; the paper expected gray frames to generalise better across
 tracks; the RGB model alone drives the next round's laps). Each round's models are screened on
-the training tracks (race seeds 9000+, 10 runs); the RGB model the screens pick (PROTOCOL_ROUND)
+the training tracks (race seeds 9000+, 10 runs); the RGB model the screens pick (PROTOCOL_ROUNDS)
 plays the protocol on them and on every held-out track, then the report
 (results/tracks/five_dagger).
 """
@@ -34,7 +34,7 @@ ROUNDS = (("d1", 1000), ("d2", 1000), ("d3", 1000))  # each round's model: name,
 GRAY_ROUNDS = 2  # rounds 1..GRAY_ROUNDS train a grayscale twin too
 # The round whose RGB model plays the protocol, picked on the screens alone (session 34: d2
 # finished 46 of 50 screened laps, d3 45, with d3 slower on zengarden and candela_city).
-PROTOCOL_ROUND = 2
+PROTOCOL_ROUNDS = ((2, "DriftModel_5tracks_dagger"),)  # (round, row) pairs
 GROUPS = (("mixed", 5), ("alone", 5))  # laps per track and round: mixed with the coach, alone
 PLAN = rounds.Rounds(config="configs/tracks/five_dagger.py", tracks=TRACKS, r=R,
                      data="data/tracks_five_dagger",
@@ -52,5 +52,5 @@ def get_config(arg="candela_city_1"):
 def stages():
     return ([s for s in five_tracks.stages() if s["run"] in ("collect", "train")]
             + PLAN.round_stages()
-            + PLAN.protocol_stages(PROTOCOL_ROUND, "DriftModel_5tracks_dagger",
+            + PLAN.protocol_stages(PROTOCOL_ROUNDS,
                                    "results/tracks/five_dagger"))

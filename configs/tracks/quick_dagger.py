@@ -12,8 +12,8 @@ a fifth of `_x5`'s), BASE trains the shipped DT (multitrack.SHIPPED) on them, an
 start from BASE: the DT's own states, labelled by the coach, in place of most coach laps and
 of the three-stage chain. Race seeds of the rounds: SEED + 1000 * (the track's index in
 split.TRAIN) + 100 N + i, which no evaluation, screen or other store uses.
-Then screens (race seeds 9000+, 10 runs a track), the protocol for the round the screens pick
-(PROTOCOL_ROUND) on the training tracks and every held-out track, and the report
+Then screens (race seeds 9000+, 10 runs a track), the protocol for the rounds the screens pick
+(PROTOCOL_ROUNDS) on the training tracks and every held-out track, and the report
 (results/tracks/quick_dagger). Each model is exported to EXPORTS as soon as it is trained and
 read from there (rounds.py), so that, committed, they carry the plan over to a new machine.
 """
@@ -23,10 +23,13 @@ from configs.tracks import five_tracks, multitrack, rounds, volume
 TRACKS = five_tracks.TRACKS  # lighthouse, zengarden, snowtuxpeak, candela_city, fortmagma
 R = "runs/tracks/quick_dagger"
 BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped DT
-ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000), ("q4", 1000))
-# The round whose model plays the protocol, picked on the screens alone (session 35: q3 finished
-# 39 of 50 screened laps, q4 38, q2 35; none of them all of fortmagma's and candela_city's).
-PROTOCOL_ROUND = 3
+# q1-q4 (session 35) trade candela_city and fortmagma back and forth, q4's validation loss still
+# falling at its last step; q5 trains three times as long on every round's laps (session 36)
+ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000), ("q4", 1000), ("q5", 3000))
+# The rounds whose models play the protocol, (round, row) pairs, picked on the screens alone
+# (session 35: q3 finished 39 of 50 screened laps, q4 38, q2 35; none of them all of fortmagma's
+# and candela_city's).
+PROTOCOL_ROUNDS = ((3, "DriftModel_5tracks_quick"),)
 # 5 % of the episodes validate (the default 20 % would keep 30 of the 150 coach laps and 10 of a
 # round's 50 from training; 20 validation batches are all a validation reads anyway)
 TRAIN_ARGS = ("--config.data.val_fraction=0.05",)
@@ -58,5 +61,5 @@ def stages():
     collects = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
                 for t in TRACKS]
     return (collects + base() + PLAN.round_stages()
-            + PLAN.protocol_stages(PROTOCOL_ROUND, "DriftModel_5tracks_quick",
+            + PLAN.protocol_stages(PROTOCOL_ROUNDS,
                                    "results/tracks/quick_dagger"))

@@ -125,10 +125,12 @@ class Rounds:
                                   "--base_seed", "9000") for t in self.tracks]
         return out
 
-    def protocol_stages(self, n: int, row: str, report: str) -> list[dict]:
-        """Round n's RGB model as `row` on the protocol (20 runs, seeds 1234+, beside the coaches
-        and the AI) on the training tracks, then on every held-out track, then the report."""
-        model = f"{row}=dt:{self.model(n)}{end_to_end.TARGET}"
+    def protocol_stages(self, picks: tuple[tuple[int, str], ...], report: str) -> list[dict]:
+        """Each picked round n's RGB model as its `row` ((n, row) pairs) on the protocol (20 runs,
+        seeds 1234+, beside the coaches and the AI) on the training tracks, then on every
+        held-out track, then the report. One evaluation a track holds every pick: a pick added
+        later plays only its own runs, and summary.json keeps the earlier picks' rows."""
+        model = ",".join(f"{row}=dt:{self.model(n)}{end_to_end.TARGET}" for n, row in picks)
         out = [self.evaluate(f"eval_{t}", t, model, 20, f"{self.r}/eval/{t}") for t in self.tracks]
         out += [self.evaluate(f"heldout_{t}", t, model, 20, f"{self.r}/eval/{t}")
                 for t in end_to_end.HELD_OUT]
