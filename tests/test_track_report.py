@@ -45,6 +45,12 @@ def test_the_report_tables_every_track_against_the_ai(tmp_path):
         track_report.main(["--evals", str(tmp_path / "out"), "--out", str(tmp_path / "x")])
 
 
+def _round_seeds(config):
+    return {config.get_config(f"{t}_{n}").base_seed + i for t in config.TRACKS
+            for n in range(1, len(config.ROUNDS) + 1)
+            for i in range(sum(k for _, k in config.PLAN.groups))}
+
+
 def test_quick_dagger_trains_its_base_from_the_shipped_dt_on_the_30_lap_stores():
     from configs.tracks import collect, five_dagger, multitrack, quick_dagger
 
@@ -74,12 +80,42 @@ def test_quick_dagger_trains_its_base_from_the_shipped_dt_on_the_30_lap_stores()
     assert [stages[names.index(f"collect_{t}")]["config"] for t in quick_dagger.TRACKS] == [
         f"configs/tracks/collect.py:{t}" for t in quick_dagger.TRACKS]
     # its rounds' race seeds are none of five_dagger's (both plans' stores can sit side by side)
-    def seeds(config):
-        return {config.get_config(f"{t}_{n}").base_seed + i for t in config.TRACKS
-                for n in range(1, len(config.ROUNDS) + 1)
-                for i in range(sum(k for _, k in config.PLAN.groups))}
-    assert not seeds(quick_dagger) & seeds(five_dagger)
+    assert not _round_seeds(quick_dagger) & _round_seeds(five_dagger)
     assert quick_dagger.PLAN.data != five_dagger.PLAN.data
+
+
+def test_ten_dagger_trains_on_every_training_track_and_on_quick_daggers_rounds():
+    from configs.tracks import collect, five_dagger, quick_dagger, split, ten_dagger
+
+    stages = experiment.load_stages("configs/tracks/ten_dagger.py")
+    names = [s["name"] for s in stages]
+    assert ten_dagger.TRACKS == split.TRAIN and len(split.TRAIN) <= 10 <= len(split.HELD_OUT) + 2
+    # its base: quick_dagger's START_ROUND model on the ten tracks' 30 coach laps and on every
+    # quick_dagger round's laps, those upweighted as in quick_dagger
+    prior = [quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)
+             for t in quick_dagger.TRACKS]
+    assert list(ten_dagger.PLAN.prior_rounds) == prior
+    base = stages[names.index("t0")]["args"]
+    coach = [collect.store(t) for t in split.TRAIN]
+    assert f"--config.data.store={','.join(coach + prior)}" in base
+    assert f"--config.data.upweight_stores={','.join(prior)}" in base
+    assert f"--config.init_from={quick_dagger.PLAN.model(ten_dagger.START_ROUND)}" in base
+    assert stages[names.index("t0")]["skip_if"] == f"{ten_dagger.PLAN.start}/model.json"
+    # every store it reads is collected by an earlier stage (quick_dagger's, then the five new
+    # tracks'), and quick_dagger's trainings come with it, done where their exports exist
+    collected = {s["config"].split(":")[1] for s in stages[:names.index("t0")]
+                 if s["run"] == "collect"}
+    assert {f"{t}_{n}" for t in quick_dagger.TRACKS
+            for n in range(1, len(quick_dagger.ROUNDS) + 1)} <= collected
+    assert set(split.TRAIN) <= collected
+    assert all(s.get("skip_if") for s in stages[:names.index("t0")] if s["run"] == "train")
+    # its rounds learn from every round so far, quick_dagger's among them
+    for n, (name, _) in enumerate(ten_dagger.ROUNDS, 1):
+        args = stages[names.index(name)]["args"]
+        own = [ten_dagger.store(t, k) for k in range(1, n + 1) for t in split.TRAIN]
+        assert f"--config.data.upweight_stores={','.join(prior + own)}" in args
+    assert not _round_seeds(ten_dagger) & (_round_seeds(quick_dagger) | _round_seeds(five_dagger))
+    assert len({ten_dagger.PLAN.data, quick_dagger.PLAN.data, five_dagger.PLAN.data}) == 3
 
 
 def test_the_report_says_how_its_evaluations_were_played(tmp_path):
@@ -246,7 +282,8 @@ def test_dagger_rounds_chain_learners_and_seeds_on_the_training_tracks_only():
 
 
 @pytest.mark.parametrize("plan, start", [("five_dagger", "runs/tracks/five_tracks/dt5"),
-                                         ("quick_dagger", "results/tracks/quick_dagger/models/b0")])
+                                         ("quick_dagger", "results/tracks/quick_dagger/models/b0"),
+                                         ("ten_dagger", "results/tracks/ten_dagger/models/t0")])
 def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_coach(plan, start):
     import importlib
 
@@ -269,14 +306,16 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
              for n in range(1, len(config.ROUNDS) + 1)
              for i in range(sum(k for _, k in config.PLAN.groups))]
     assert len(set(seeds)) == len(seeds) and min(seeds) > 100_000
-    for bad in ("abyss_1", "candela_city_0", f"candela_city_{len(config.ROUNDS) + 1}"):
+    other = next(t for t in (*split.TRAIN, *split.HELD_OUT) if t not in config.TRACKS)
+    for bad in (f"{other}_1", "candela_city_0", f"candela_city_{len(config.ROUNDS) + 1}"):
         with pytest.raises(ValueError, match="training track"):
             config.get_config(bad)
     # Round N trains from round N-1 on the coach laps and rounds 1..N, those upweighted.
     for n, (name, _) in enumerate(config.ROUNDS, 1):
         args = by_name[name]["args"]
         stores = next(a for a in args if a.startswith("--config.data.store=")).split("=")[1]
-        rounds = [config.store(t, r) for r in range(1, n + 1) for t in config.TRACKS]
+        rounds = [*config.PLAN.prior_rounds,
+                  *(config.store(t, r) for r in range(1, n + 1) for t in config.TRACKS)]
         assert stores.split(",") == [*config.PLAN.coach_stores, *rounds]
         assert f"--config.init_from={config.PLAN.model(n - 1)}" in args
         assert f"--config.data.upweight_stores={','.join(rounds)}" in args

@@ -1,5 +1,5 @@
 """DAgger rounds on several training tracks, end to end, as one plan a config file instantiates
-(five_dagger.py, quick_dagger.py): its collections, trainings, screens, protocol and report.
+(five_dagger.py, quick_dagger.py, ten_dagger.py): its collections, trainings, screens, protocol and report.
 
 Round N on a training track: `groups`' laps driven by round N-1's DT (round 0: `start`), the
 coach acting instead with probability 0.5 ** N at each step in a group called "mixed"
@@ -9,8 +9,8 @@ protocol's target (evaluate_models.TARGET_PER_METRE times the track's length). T
 action is every step's label. Race seeds `seed` + 1000 * (the track's index in split.TRAIN) +
 100 N + i. Round N's model (<r>/<round name>): round N-1's, trained on end to end
 (volume.END_TO_END: batch 8, lr 1e-4 cosine, the coach's steer as labels) on `coach_stores`
-and every round's laps up to N, those `upweight` times each; in the first `gray_rounds` rounds
-also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-1's twin, round
+and every round's laps up to N (and `prior_rounds`, an earlier plan's), those `upweight` times
+each; in the first `gray_rounds` rounds also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-1's twin, round
 0's RGB stem summed over the colours).
 With `exports` set, each model is exported (jaxkart.export: its best checkpoint's parameters,
 about 6 MB) to <exports>/<name> as soon as it is trained, and every later stage reads it from
@@ -45,6 +45,7 @@ class Rounds:
     max_steps: int = 1200  # above every training track's time limit (candela_city's 1,051)
     exports: str = ""  # where each trained model is exported and read from ("": its workdir)
     train_args: tuple[str, ...] = ()  # more flags of every round's training
+    prior_rounds: tuple[str, ...] = ()  # an earlier plan's round stores: trained on like its own
 
     def store(self, track: str, n: int) -> str:
         return f"{self.data}/r{n}/{track}"
@@ -87,7 +88,8 @@ class Rounds:
 
     def train_round(self, n: int, gray: bool = False) -> dict:
         """Round n's model; `gray`: its grayscale twin."""
-        rounds = [self.store(t, k) for k in range(1, n + 1) for t in self.tracks]
+        rounds = [*self.prior_rounds,
+                  *(self.store(t, k) for k in range(1, n + 1) for t in self.tracks)]
         name, steps = self.rounds[n - 1]
         stage = volume.train(name + ("_gray" if gray else ""), *volume.END_TO_END,
                             *([multitrack.GRAY] if gray else []),
