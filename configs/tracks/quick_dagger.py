@@ -27,9 +27,9 @@ BASE = ("b0", 1500)  # round 0's learner: name, training steps from the shipped 
 # falling at its last step; q5 trains three times as long on every round's laps (session 36)
 ROUNDS = (("q1", 1000), ("q2", 1000), ("q3", 1000), ("q4", 1000), ("q5", 3000))
 # The rounds whose models play the protocol, (round, row) pairs, picked on the screens alone
-# (session 35: q3 finished 39 of 50 screened laps, q4 38, q2 35; none of them all of fortmagma's
-# and candela_city's).
-PROTOCOL_ROUNDS = ((3, "DriftModel_5tracks_quick"),)
+# (session 35: q3 finished 39 of 50 screened laps, q4 38, q2 35, none of them all of fortmagma's
+# and candela_city's; session 36: q5 49 of 50, all of both).
+PROTOCOL_ROUNDS = ((3, "DriftModel_5tracks_quick"), (5, "DriftModel_5tracks_quick_q5"))
 # 5 % of the episodes validate (the default 20 % would keep 30 of the 150 coach laps and 10 of a
 # round's 50 from training; 20 validation batches are all a validation reads anyway)
 TRAIN_ARGS = ("--config.data.val_fraction=0.05",)
