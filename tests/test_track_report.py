@@ -89,7 +89,7 @@ def test_ten_dagger_trains_on_every_training_track_and_on_quick_daggers_rounds()
 
     stages = experiment.load_stages("configs/tracks/ten_dagger.py")
     names = [s["name"] for s in stages]
-    assert ten_dagger.TRACKS == split.TRAIN and len(split.TRAIN) <= 10 <= len(split.HELD_OUT) + 2
+    assert ten_dagger.TRACKS == split.TRAIN and len(split.TRAIN) <= 10 and len(split.HELD_OUT) >= 8
     # its base: quick_dagger's START_ROUND model on the ten tracks' 30 coach laps and on every
     # quick_dagger round's laps, those upweighted as in quick_dagger
     prior = [quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)

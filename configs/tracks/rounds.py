@@ -1,5 +1,6 @@
 """DAgger rounds on several training tracks, end to end, as one plan a config file instantiates
-(five_dagger.py, quick_dagger.py, ten_dagger.py): its collections, trainings, screens, protocol and report.
+(five_dagger.py, quick_dagger.py, ten_dagger.py): its collections, trainings, screens, protocol
+and report.
 
 Round N on a training track: `groups`' laps driven by round N-1's DT (round 0: `start`), the
 coach acting instead with probability 0.5 ** N at each step in a group called "mixed"
@@ -10,8 +11,8 @@ action is every step's label. Race seeds `seed` + 1000 * (the track's index in s
 100 N + i. Round N's model (<r>/<round name>): round N-1's, trained on end to end
 (volume.END_TO_END: batch 8, lr 1e-4 cosine, the coach's steer as labels) on `coach_stores`
 and every round's laps up to N (and `prior_rounds`, an earlier plan's), those `upweight` times
-each; in the first `gray_rounds` rounds also its grayscale twin (<r>/<name>_gray: the same data and steps, from round N-1's twin, round
-0's RGB stem summed over the colours).
+each; in the first `gray_rounds` rounds also its grayscale twin (<r>/<name>_gray: the same data
+and steps, from round N-1's twin, round 0's RGB stem summed over the colours).
 With `exports` set, each model is exported (jaxkart.export: its best checkpoint's parameters,
 about 6 MB) to <exports>/<name> as soon as it is trained, and every later stage reads it from
 there; a training whose export exists is done. Committed, the exports carry a plan over to a
