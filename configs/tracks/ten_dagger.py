@@ -21,7 +21,8 @@ TRACKS = split.TRAIN
 R = "runs/tracks/ten_dagger"
 START_ROUND = 5  # quick_dagger's round whose model BASE trains on
 BASE = ("t0", 1500)
-ROUNDS = (("t1", 1000), ("t2", 1000))
+# t3 trains as long as quick_dagger's q5, the round that first lapped all of its five tracks
+ROUNDS = (("t1", 1000), ("t2", 1000), ("t3", 3000))
 PROTOCOL_ROUNDS = ((2, "DriftModel_10tracks"),)  # (round, row) pairs, picked on the screens
 TRAIN_ARGS = quick_dagger.TRAIN_ARGS
 PRIOR = tuple(quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)
