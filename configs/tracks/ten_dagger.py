@@ -23,7 +23,8 @@ START_ROUND = 5  # quick_dagger's round whose model BASE trains on
 BASE = ("t0", 1500)
 # t3 trains as long as quick_dagger's q5, the round that first lapped all of its five tracks
 ROUNDS = (("t1", 1000), ("t2", 1000), ("t3", 3000))
-PROTOCOL_ROUNDS = ((2, "DriftModel_10tracks"),)  # (round, row) pairs, picked on the screens
+# (round, row) pairs, to be picked on the screens (none played yet: the last round stands in)
+PROTOCOL_ROUNDS = ((3, "DriftModel_10tracks"),)
 TRAIN_ARGS = quick_dagger.TRAIN_ARGS
 PRIOR = tuple(quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)
               for t in quick_dagger.TRACKS)
