@@ -18,7 +18,7 @@ Then screens (race seeds 9000+, 10 runs a track), the protocol for the rounds th
 read from there (rounds.py), so that, committed, they carry the plan over to a new machine.
 """
 
-from configs.tracks import five_tracks, multitrack, rounds, volume
+from configs.tracks import five_tracks, multitrack, rounds
 
 TRACKS = five_tracks.TRACKS  # lighthouse, zengarden, snowtuxpeak, candela_city, fortmagma
 R = "runs/tracks/quick_dagger"
@@ -48,13 +48,7 @@ def get_config(arg="candela_city_1"):
 
 def base() -> list[dict]:
     """BASE's training from the shipped DT on the coach stores, and its export (PLAN.start)."""
-    workdir = f"{R}/{BASE[0]}"
-    stage = volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
-                         "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-                         *TRAIN_ARGS, workdir=workdir, store=",".join(COACH_STORES),
-                         init_from=multitrack.SHIPPED)
-    return [{**stage, "skip_if": f"{PLAN.start}/model.json"},
-            *PLAN.export_stage(workdir, f"DriftModel_quick_{BASE[0]}")]
+    return PLAN.base_stages(*BASE, init_from=multitrack.SHIPPED)
 
 
 def stages():

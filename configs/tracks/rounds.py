@@ -87,21 +87,33 @@ class Rounds:
                            for group, episodes in self.groups]
         return config
 
+    def _train(self, name: str, steps: int, workdir: str, stores, upweighted, init_from: str,
+               *flags: str) -> dict:
+        """An end-to-end training on `coach_stores` and `stores`, `upweighted` of them weighted
+        `upweight` times."""
+        weights = [f"--config.data.upweight={self.upweight}", "--config.data.upweight_fraction=1.0",
+                   f"--config.data.upweight_stores={','.join(upweighted)}"] if upweighted else []
+        return volume.train(name, *volume.END_TO_END, *flags, f"--config.train.steps={steps}",
+                            "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
+                            *weights, *self.train_args, workdir=workdir,
+                            store=",".join([*self.coach_stores, *stores]), init_from=init_from)
+
+    def base_stages(self, name: str, steps: int, init_from: str, upweighted=()) -> list[dict]:
+        """Round 0's learner, `start` (its export): `name` trained `steps` from `init_from` on
+        `coach_stores` and `upweighted` (those weighted up), then exported; done where `start`
+        holds a model."""
+        workdir = f"{self.r}/{name}"
+        stage = self._train(name, steps, workdir, upweighted, upweighted, init_from)
+        return [{**stage, "skip_if": f"{self.start}/model.json"},
+                *self.export_stage(workdir, f"DriftModel_{self.label}_{name}")]
+
     def train_round(self, n: int, gray: bool = False) -> dict:
         """Round n's model; `gray`: its grayscale twin."""
         rounds = [*self.prior_rounds,
                   *(self.store(t, k) for k in range(1, n + 1) for t in self.tracks)]
         name, steps = self.rounds[n - 1]
-        stage = volume.train(name + ("_gray" if gray else ""), *volume.END_TO_END,
-                            *([multitrack.GRAY] if gray else []),
-                            f"--config.train.steps={steps}", "--config.train.eval_every=250",
-                            "--config.train.checkpoint_every=100",
-                            f"--config.data.upweight={self.upweight}",
-                            "--config.data.upweight_fraction=1.0",
-                            f"--config.data.upweight_stores={','.join(rounds)}",
-                            *self.train_args, workdir=self.workdir(n, gray),
-                            store=",".join([*self.coach_stores, *rounds]),
-                            init_from=self.model(n - 1, gray))
+        stage = self._train(name + ("_gray" if gray else ""), steps, self.workdir(n, gray), rounds,
+                            rounds, self.model(n - 1, gray), *([multitrack.GRAY] if gray else []))
         if self.exports:
             stage["skip_if"] = f"{self.model(n, gray)}/model.json"
         return stage

@@ -15,7 +15,7 @@ collections and trainings: on a machine that has lost data/, they collect its st
 its committed exports stand for its trainings.
 """
 
-from configs.tracks import quick_dagger, rounds, split, volume
+from configs.tracks import quick_dagger, rounds, split
 
 TRACKS = split.TRAIN
 R = "runs/tracks/ten_dagger"
@@ -43,16 +43,8 @@ def get_config(arg="abyss_1"):
 
 def base() -> list[dict]:
     """BASE's training from quick_dagger's START_ROUND model, and its export (PLAN.start)."""
-    workdir = f"{R}/{BASE[0]}"
-    stage = volume.train(BASE[0], *volume.END_TO_END, f"--config.train.steps={BASE[1]}",
-                         "--config.train.eval_every=250", "--config.train.checkpoint_every=100",
-                         f"--config.data.upweight={PLAN.upweight}",
-                         "--config.data.upweight_fraction=1.0",
-                         f"--config.data.upweight_stores={','.join(PRIOR)}", *TRAIN_ARGS,
-                         workdir=workdir, store=",".join([*PLAN.coach_stores, *PRIOR]),
-                         init_from=quick_dagger.PLAN.model(START_ROUND))
-    return [{**stage, "skip_if": f"{PLAN.start}/model.json"},
-            *PLAN.export_stage(workdir, f"DriftModel_ten_{BASE[0]}")]
+    return PLAN.base_stages(*BASE, init_from=quick_dagger.PLAN.model(START_ROUND),
+                            upweighted=PRIOR)
 
 
 def stages():
