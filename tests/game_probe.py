@@ -23,16 +23,45 @@ def check_env(render: bool, flat: bool = False) -> dict:
 
     env = gym.make(jaxkart.FLAT_ENV_ID if flat else jaxkart.ENV_ID, track="lighthouse", laps=1,
                    render=render, max_steps=200)
+    raw, resets = env.unwrapped, []
+    reset = raw.reset
+
+    def recording_reset(**kwargs):
+        obs, info = reset(**kwargs)
+        resets.append((info["race_seed"], {k: np.array(v) for k, v in obs.items()}))
+        return obs, info
+
+    raw.reset = recording_reset
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            gym_check_env(env.unwrapped, skip_render_check=True)
+            gym_check_env(raw, skip_render_check=True)
             error = None
         except Exception as e:  # noqa: BLE001
-            error = f"{type(e).__name__}: {e}"
+            error = f"{type(e).__name__}: {e} (resets of one race seed: {_reset_diffs(resets)})"
     env.close()
     return {"error": error, "warnings": [str(w.message) for w in caught],
             "action_space": str(env.action_space)}
+
+
+def _reset_diffs(resets: list) -> list:
+    """For each reset whose race seed an earlier reset had: the observation entries that differ
+    from that first one's, with how many elements and by how much at most (CI once failed
+    check_env's determinism check with nothing more to go on)."""
+    first, diffs = {}, []
+    for i, (seed, obs) in enumerate(resets):
+        if seed not in first:
+            first[seed] = (i, obs)
+            continue
+        j, base = first[seed]
+        for key, value in obs.items():
+            other = base[key]
+            if value.shape != other.shape or not np.array_equal(value, other):
+                delta = (np.abs(value.astype(np.float64) - other.astype(np.float64))
+                         if value.shape == other.shape else np.array([np.inf]))
+                diffs.append(f"reset {i} vs {j} (seed {seed}): {key} "
+                             f"{int((delta > 0).sum())} differ, max {float(delta.max()):.3g}")
+    return diffs or ["none differ"]
 
 
 def lap_frames(seed: int = 7, laps_in_process: int = 2, out: str = "") -> dict:

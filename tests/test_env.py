@@ -66,8 +66,10 @@ def test_a_gl_error_left_by_the_game_does_not_fail_the_frame_read():
 def test_check_env_fails_on_the_wall_clock():
     # The control: with the scenery animated by the wall clock (the game's own behaviour),
     # check_env's seed-determinism check fails, so the test above can fail.
+    # The failure names what differed (which reset, which entry, how many elements): the frames.
     result = probe("check_env", env={"JAXKART_WALL_CLOCK": "1"}, render=True)
     assert result["error"] is not None and "deterministic" in result["error"]
+    assert "(seed 123): image " in result["error"], result["error"]
 
 
 @pytest.mark.game
