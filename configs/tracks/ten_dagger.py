@@ -21,9 +21,11 @@ TRACKS = split.TRAIN
 R = "runs/tracks/ten_dagger"
 START_ROUND = 5  # quick_dagger's round whose model BASE trains on
 BASE = ("t0", 1500)
-# t3 trains as long as quick_dagger's q5, the round that first lapped all of its five tracks
-ROUNDS = (("t1", 1000), ("t2", 1000), ("t3", 3000))
-# (round, row) pairs, to be picked on the screens (none played yet: the last round stands in)
+# t3 trains as long as quick_dagger's q5, the round that first lapped all of its five tracks;
+# t4 as long, on round 4's laps (driven by t3) as well
+ROUNDS = (("t1", 1000), ("t2", 1000), ("t3", 3000), ("t4", 3000))
+# (round, row) pairs. t3 was named before any of its laps were played (no screens): the last
+# round trained when the protocol ran, so no held-out or screen result picked it
 PROTOCOL_ROUNDS = ((3, "DriftModel_10tracks"),)
 TRAIN_ARGS = quick_dagger.TRAIN_ARGS
 PRIOR = tuple(quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)
