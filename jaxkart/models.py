@@ -11,6 +11,9 @@ Data flow of the Decision Transformer, per step t of a [batch, time] batch::
     tokens (R_t, s_t, a_t) + timestep embedding(t) -> LayerNorm -> causal pre-LN GPT
     -> hidden at s_t's token -> action head: steer (tanh), acceleration (sigmoid), drift/brake logits
 
+(model.state_frame "kart": velocity_t and rotation_t are first turned into the kart's own frame,
+kart_frame_state.)
+
 Padding: `mask` [batch, time] (True = real step) masks every BatchNorm's statistics and the
 attention keys, so what lies under the mask changes neither the real steps' predictions nor the
 batch statistics. The action a_t is read from the state token s_t, so it never sees a_t.
@@ -81,10 +84,38 @@ def default_model_config() -> ml_collections.ConfigDict:
     c.attention_block = 300  # causal self-attention in query blocks of this many tokens
     # (jaxkart.attention: skips the masked half of the products, hand-written backward; same
     # results up to float rounding); 0: plain masked einsum attention
+    c.state_frame = "world"  # the kart state's frame: "world" (velocity and rotation as the game
+    # gives them, world frame: the paper's) or "kart" (kart_frame_state: the velocity seen from
+    # the kart and the world's vertical seen from the kart; a track turned about the vertical
+    # gives the same inputs, so the DT cannot tell tracks or places by their compass heading)
     c.conv_impl = "fast"  # encoder/decoder convolutions (jaxkart.conv): "fast" (matmul kernel
     # gradients: same parameters and results up to float rounding, faster backward on CPU) or
     # "xla" (plain lax, = nn.Conv / nn.ConvTranspose)
     return c
+
+
+STATE_FRAMES = ("world", "kart")
+UP = (0.0, 1.0, 0.0)  # the game's world vertical (y)
+
+
+def rotate_by_inverse(rotation: jax.Array, v: jax.Array) -> jax.Array:
+    """v [..., 3] (world frame) seen from a body turned by `rotation` [..., 4] (the game's
+    quaternion, x, y, z, w; normalised here, either sign): R(q)^T v."""
+    q = rotation / jnp.maximum(jnp.linalg.norm(rotation, axis=-1, keepdims=True), 1e-6)
+    u, w = -q[..., :3], q[..., 3:]  # the conjugate: the inverse rotation
+    t = 2.0 * jnp.cross(u, v)
+    return v + w * t + jnp.cross(u, t)
+
+
+def kart_frame_state(velocity: jax.Array, rotation: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """World-frame velocity [..., 3] and rotation [..., 4] -> (the velocity in the kart's frame
+    [..., 3], the world's vertical in the kart's frame and a 0 [..., 4]: its pitch and roll,
+    no heading). Unchanged when the world (velocity and rotation alike) turns about the
+    vertical, or when the quaternion changes sign."""
+    up = jnp.broadcast_to(jnp.asarray(UP, velocity.dtype), velocity.shape)
+    return (rotate_by_inverse(rotation, velocity),
+            jnp.concatenate([rotate_by_inverse(rotation, up),
+                             jnp.zeros_like(velocity[..., :1])], axis=-1))
 
 
 def to_model_input(images: jax.Array, grayscale: bool) -> jax.Array:
@@ -419,10 +450,16 @@ class DecisionTransformer(nn.Module):
             image_emb = batch["image_embeddings"]
         else:
             image_emb = self.image_embeddings(batch["images"], mask, train=train)
+        velocity, rotation = batch["velocity"], batch["rotation"]
+        if self.config.state_frame not in STATE_FRAMES:
+            raise ValueError(f"model.state_frame={self.config.state_frame!r}: use one of "
+                             f"{', '.join(STATE_FRAMES)}")
+        if self.config.state_frame == "kart":
+            velocity, rotation = kart_frame_state(velocity, rotation)
         features = jnp.concatenate([
             self.image_feature(image_emb, train=train, mask=mask),
-            self.velocity_feature(batch["velocity"], train=train, mask=mask),
-            self.rotation_feature(batch["rotation"], train=train, mask=mask),
+            self.velocity_feature(velocity, train=train, mask=mask),
+            self.rotation_feature(rotation, train=train, mask=mask),
         ], axis=-1)
         return self.state_embed(features)
 

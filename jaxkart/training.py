@@ -371,6 +371,24 @@ def _fit_loaded(loaded: dict, model_config, source: str, source_model=None) -> d
     return {**loaded, "params": params}
 
 
+STATE_FEATURES = ("velocity_feature", "rotation_feature")
+
+
+def _fresh_state_features(loaded: dict, fresh: dict, model_config, source_config,
+                          source: str) -> dict:
+    """`loaded` with the velocity and rotation features (params and BatchNorm stats) of `fresh`
+    where init_from's model.state_frame is not `model_config`'s: they were fit to other inputs
+    (world- vs kart-frame), so they start over; the rest of the model is kept."""
+    source_model = (source_config or {}).get("model") or {}
+    old = source_model.get("state_frame", "world")
+    if old == model_config.state_frame or "velocity_feature" not in loaded.get("params", {}):
+        return loaded
+    logging.info("init_from=%s: model.state_frame %s -> %s, the velocity and rotation "
+                 "features start fresh", source, old, model_config.state_frame)
+    return {k: {**tree, **{n: fresh[k][n] for n in STATE_FEATURES if n in fresh.get(k, {})}}
+            for k, tree in loaded.items()}
+
+
 def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
                       load_init: bool = True) -> tuple[dict, dict | None]:
     """(trained variables, frozen encoder variables or None) at step 0.
@@ -399,6 +417,8 @@ def initial_variables(config: ml_collections.ConfigDict, rng: jax.Array,
                                            "aim_head": variables["params"]["aim_head"]}}
         checkpoints.require_same_structure(
             variables, loaded, f"the best checkpoint of init_from={config.init_from}")
+        loaded = _fresh_state_features(loaded, variables, config.model, source_config,
+                                       config.init_from)
         variables = loaded
     if config.init_encoder_from and load_init:
         _, loaded = checkpoints.load_for_inference(config.init_encoder_from, "best")

@@ -232,6 +232,79 @@ def test_behaviour_cloning_ignores_returns_to_go(tiny):
         np.testing.assert_allclose(bc_base[name], zero[name], rtol=1e-6, atol=1e-6)
 
 
+# -- the kart state's frame ------------------------------------------------------------------
+
+def quaternion_matrix(q):
+    """The rotation matrix of a unit quaternion (x, y, z, w), written out (numpy)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def yaw(angle):
+    """(matrix, quaternion x, y, z, w) of a turn by `angle` about the world vertical (y)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return (np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            np.array([0, np.sin(angle / 2), 0, np.cos(angle / 2)]))
+
+
+def quaternion_product(a, b):
+    (ax, ay, az, aw), (bx, by, bz, bw) = a, b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def test_kart_frame_state_is_the_inverse_rotation_and_has_no_heading():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(6, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    v = rng.normal(0, 10, (6, 3))
+    kart_v, up = models.kart_frame_state(jnp.asarray(v, jnp.float32),
+                                         jnp.asarray(q * 3.0, jnp.float32))  # any norm
+    for i in range(6):
+        m = quaternion_matrix(q[i])
+        np.testing.assert_allclose(np.asarray(kart_v[i]), m.T @ v[i], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(up[i, :3]), m.T @ np.array(models.UP), atol=1e-5)
+    assert np.all(np.asarray(up[:, 3]) == 0)
+    # The world turned about the vertical (velocity and rotation alike), the quaternion's sign
+    # flipped: the same kart-frame state. A turn about another axis does change it (the control).
+    for angle in (0.4, np.pi / 2, 3.0):
+        turn, turn_q = yaw(angle)
+        turned_q = np.stack([-quaternion_product(turn_q, qi) for qi in q])
+        again = models.kart_frame_state(jnp.asarray(v @ turn.T, jnp.float32),
+                                        jnp.asarray(turned_q, jnp.float32))
+        np.testing.assert_allclose(np.asarray(again[0]), np.asarray(kart_v), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(again[1]), np.asarray(up), atol=1e-5)
+    roll_q = np.array([np.sin(0.2), 0, 0, np.cos(0.2)])
+    rolled = models.kart_frame_state(jnp.asarray(v, jnp.float32), jnp.asarray(
+        np.stack([quaternion_product(roll_q, qi) for qi in q]), jnp.float32))
+    assert not np.allclose(np.asarray(rolled[1]), np.asarray(up), atol=1e-2)
+
+
+@pytest.mark.parametrize("frame", ["world", "kart"])
+def test_a_kart_frame_dt_acts_alike_on_a_track_turned_about_the_vertical(frame):
+    cfg = tiny_config(state_frame=frame)
+    model = models.DecisionTransformer(cfg)
+    variables = models.init_variables(cfg, jax.random.key(2))
+    batch = random_batch(cfg, 2, 6, seed=4)
+    q = batch["rotation"] / np.linalg.norm(batch["rotation"], axis=-1, keepdims=True)
+    turn, turn_q = yaw(1.1)
+    turned = dict(batch, velocity=(batch["velocity"] @ turn.T).astype(np.float32),
+                  rotation=np.apply_along_axis(lambda qi: quaternion_product(turn_q, qi), -1,
+                                               q).astype(np.float32))
+    base = to_np(model.apply(variables, dict(batch, rotation=q.astype(np.float32)), train=False))
+    after = to_np(model.apply(variables, turned, train=False))
+    same = np.allclose(base["steer"], after["steer"], atol=1e-5)
+    assert same == (frame == "kart")  # the world-frame DT (the paper's) sees the heading
+
+
+def test_an_unknown_state_frame_is_one_clear_error():
+    cfg = tiny_config(state_frame="camera")
+    with pytest.raises(ValueError, match="model.state_frame='camera': use one of world, kart"):
+        models.init_variables(cfg, jax.random.key(0))
+
+
 # -- padding ---------------------------------------------------------------------------------
 
 def padded_batch(cfg, seed=0):

@@ -114,6 +114,13 @@ def test_ten_dagger_trains_on_every_training_track_and_on_quick_daggers_rounds()
         args = stages[names.index(name)]["args"]
         own = [ten_dagger.store(t, k) for k in range(1, n + 1) for t in split.TRAIN]
         assert f"--config.data.upweight_stores={','.join(prior + own)}" in args
+    # k3, t3's kart-frame variant: t3's data and flags, from t3, with model.state_frame=kart
+    variant, t3 = (stages[names.index(n)]["args"] for n in (ten_dagger.KART[0], "t3"))
+    changed = {"--config.model.state_frame=kart", f"--config.train.steps={ten_dagger.KART[1]}",
+               f"--config.init_from={ten_dagger.PLAN.model(3)}"}
+    assert changed <= set(variant) and (set(variant) - changed) - {
+        a for a in variant if a.startswith("runs/")} <= set(t3)
+    assert len(variant) == len(t3) + 1 and names.index("t3") < names.index(ten_dagger.KART[0])
     assert not _round_seeds(ten_dagger) & (_round_seeds(quick_dagger) | _round_seeds(five_dagger))
     assert len({ten_dagger.PLAN.data, quick_dagger.PLAN.data, five_dagger.PLAN.data}) == 3
 
@@ -342,16 +349,19 @@ def test_dagger_rounds_start_from_their_learner_and_label_every_state_with_the_c
     assert {n.split("_", 1)[1] for n in evals if n.startswith("heldout_")} == set(split.HELD_OUT)
     assert all("--base_seed" not in a for n, a in evals.items() if not n.startswith("screen"))
     # the protocol plays the picked rounds' RGB models, each under its own row, after every screen
+    # (a pick is a round, or a model path: a variant's export, made by an earlier stage)
+    names = [s["name"] for s in stages]
     picks = config.PROTOCOL_ROUNDS
-    assert picks and all(1 <= n <= len(config.ROUNDS) for n, _ in picks)
+    assert picks and all(1 <= n <= len(config.ROUNDS) for n, _ in picks if isinstance(n, int))
+    exports = {s["args"][1]: i for i, s in enumerate(stages) if s["name"].startswith("export_")}
+    assert all(exports[n] < names.index("eval_lighthouse") for n, _ in picks if isinstance(n, str))
     for n, a in evals.items():
         if not n.startswith("screen"):
             controllers = a[a.index("--controllers") + 1].split(",")
             models = [c for c in controllers if "=dt:" in c]
             assert [m.split("=dt:")[1].split("#")[0] for m in models] == [
-                config.PLAN.model(k) for k, _ in picks]
+                config.PLAN.model(k) if isinstance(k, int) else k for k, _ in picks]
             assert [m.split("=")[0] for m in models] == [row for _, row in picks]
             assert len(set(controllers)) == len(controllers) and "_gray" not in a[1]
-    names = [s["name"] for s in stages]
     assert max(i for i, n in enumerate(names) if n.startswith("screen")) < names.index(
         "eval_lighthouse") and stages[-1]["name"] == "report"

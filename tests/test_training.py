@@ -450,6 +450,29 @@ def test_init_from_an_rgb_model_starts_a_grayscale_one_that_sees_gray_frames_ali
     np.testing.assert_allclose(np.asarray(as_gray), np.asarray(rgb), rtol=1e-4, atol=1e-4)
 
 
+def test_init_from_a_world_frame_model_starts_a_kart_frame_one_with_fresh_state_features(
+        store, tmp_path):
+    _, variables, kart, grown = _started_from_a_saved_model(store, tmp_path, 9,
+                                                            state_frame="kart")
+    fresh = training.init_variables(kart, jax.random.PRNGKey(10))  # initial_variables' key
+    for kind in ("params", "batch_stats"):
+        for name in training.STATE_FEATURES:
+            for a, b in zip(jax.tree.leaves(grown[kind][name]), jax.tree.leaves(fresh[kind][name]),
+                            strict=True):
+                np.testing.assert_array_equal(a, b)
+    # Everything else is the checkpoint's (the world-frame features would see other inputs).
+    for name in ("state_embed", "image_feature", "action_head", "block0"):
+        for a, b in zip(jax.tree.leaves(grown["params"][name]),
+                        jax.tree.leaves(variables["params"][name]), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(np.asarray(grown["params"]["velocity_feature"]["dense"]["kernel"]),
+                              np.asarray(variables["params"]["velocity_feature"]["dense"]["kernel"]))
+    # The same frame keeps them all.
+    _, same, _, kept = _started_from_a_saved_model(store, tmp_path / "same", 9)
+    for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(same), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_only_outputs_trains_the_acceleration_column_alone_on_a_loaded_driftmodel(store,
                                                                                   tmp_path):
     # A DriftModel-like DT (steer and drift predicted, the acceleration input fixed at 1) is

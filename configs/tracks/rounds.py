@@ -107,10 +107,25 @@ class Rounds:
         return [{**stage, "skip_if": f"{self.start}/model.json"},
                 *self.export_stage(workdir, f"DriftModel_{self.label}_{name}")]
 
+    def round_stores(self, n: int) -> list[str]:
+        """The round stores round n's model trains on (and weights up): prior_rounds, rounds 1..n."""
+        return [*self.prior_rounds,
+                *(self.store(t, k) for k in range(1, n + 1) for t in self.tracks)]
+
+    def variant_stages(self, n: int, name: str, steps: int, *flags: str) -> list[dict]:
+        """A variant of round n's model (<r>/<name>): round n's model trained `steps` more on
+        round n's data with `flags`, then exported (DriftModel_<label>_<name>); done where its
+        export exists."""
+        workdir = f"{self.r}/{name}"
+        stage = self._train(name, steps, workdir, self.round_stores(n), self.round_stores(n),
+                            self.model(n), *flags)
+        if self.exports:
+            stage["skip_if"] = f"{self.exports}/{name}/model.json"
+        return [stage, *self.export_stage(workdir, f"DriftModel_{self.label}_{name}")]
+
     def train_round(self, n: int, gray: bool = False) -> dict:
         """Round n's model; `gray`: its grayscale twin."""
-        rounds = [*self.prior_rounds,
-                  *(self.store(t, k) for k in range(1, n + 1) for t in self.tracks)]
+        rounds = self.round_stores(n)
         name, steps = self.rounds[n - 1]
         stage = self._train(name + ("_gray" if gray else ""), steps, self.workdir(n, gray), rounds,
                             rounds, self.model(n - 1, gray), *([multitrack.GRAY] if gray else []))
@@ -140,12 +155,14 @@ class Rounds:
                                   "--base_seed", "9000") for t in self.tracks]
         return out
 
-    def protocol_stages(self, picks: tuple[tuple[int, str], ...], report: str) -> list[dict]:
-        """Each picked round n's RGB model as its `row` ((n, row) pairs) on the protocol (20 runs,
-        seeds 1234+, beside the coaches and the AI) on the training tracks, then on every
-        held-out track, then the report. One evaluation a track holds every pick: a pick added
-        later plays only its own runs, and summary.json keeps the earlier picks' rows."""
-        model = ",".join(f"{row}=dt:{self.model(n)}{end_to_end.TARGET}" for n, row in picks)
+    def protocol_stages(self, picks: tuple[tuple[int | str, str], ...], report: str) -> list[dict]:
+        """Each pick, (n, row) pairs, as its `row` on the protocol (20 runs, seeds 1234+, beside
+        the coaches and the AI) on the training tracks, then on every held-out track, then the
+        report. n: a round (its RGB model), or a model's path (a variant's export). One
+        evaluation a track holds every pick: a pick added later plays only its own runs, and
+        summary.json keeps the earlier picks' rows."""
+        model = ",".join(f"{row}=dt:{self.model(n) if isinstance(n, int) else n}"
+                         f"{end_to_end.TARGET}" for n, row in picks)
         out = [self.evaluate(f"eval_{t}", t, model, 20, f"{self.r}/eval/{t}") for t in self.tracks]
         out += [self.evaluate(f"heldout_{t}", t, model, 20, f"{self.r}/eval/{t}")
                 for t in end_to_end.HELD_OUT]

@@ -19,18 +19,22 @@ from configs.tracks import quick_dagger, rounds, split
 
 TRACKS = split.TRAIN
 R = "runs/tracks/ten_dagger"
+EXPORTS = "results/tracks/ten_dagger/models"
 START_ROUND = 5  # quick_dagger's round whose model BASE trains on
 BASE = ("t0", 1500)
 # t3 trains as long as quick_dagger's q5, the round that first lapped all of its five tracks;
 # t4 as long, on round 4's laps (driven by t3) as well
 ROUNDS = (("t1", 1000), ("t2", 1000), ("t3", 3000), ("t4", 3000))
-# (round, row) pairs. t3 was named before any of its laps were played (no screens): the last
-# round trained when the protocol ran, so no held-out or screen result picked it
-PROTOCOL_ROUNDS = ((3, "DriftModel_10tracks"),)
+# t3's kart-frame variant (model.state_frame "kart"): t3's steering leans on the world heading
+# (docs/environment.md, session 37), which a track never seen does not share
+KART = ("k3", 2000)
+# (round or model, row) pairs. Both named before any of their laps were played (no screens): t3,
+# the last round trained when the protocol ran, and its kart-frame variant; no held-out or screen
+# result picked them
+PROTOCOL_ROUNDS = ((3, "DriftModel_10tracks"), (f"{EXPORTS}/{KART[0]}", "DriftModel_10tracks_kart"))
 TRAIN_ARGS = quick_dagger.TRAIN_ARGS
 PRIOR = tuple(quick_dagger.store(t, n) for n in range(1, len(quick_dagger.ROUNDS) + 1)
               for t in quick_dagger.TRACKS)
-EXPORTS = "results/tracks/ten_dagger/models"
 PLAN = rounds.Rounds(config="configs/tracks/ten_dagger.py", tracks=TRACKS, r=R,
                      data="data/tracks_ten_dagger", start=f"{EXPORTS}/{BASE[0]}",
                      coach_stores=rounds.coach_stores(TRACKS), rounds=ROUNDS, seed=7_000_000,
@@ -54,5 +58,6 @@ def stages():
              if s["run"] in ("collect", "train") or s["name"].startswith("export_")]
     new = [dict(name=f"collect_{t}", run="collect", config=f"configs/tracks/collect.py:{t}")
            for t in TRACKS if t not in quick_dagger.TRACKS]
-    return (quick + new + base() + PLAN.round_stages()
+    kart = PLAN.variant_stages(3, *KART, "--config.model.state_frame=kart")
+    return (quick + new + base() + PLAN.round_stages() + kart
             + PLAN.protocol_stages(PROTOCOL_ROUNDS, "results/tracks/ten_dagger"))
