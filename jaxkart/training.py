@@ -542,6 +542,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     if config.task not in tasks.TASKS:
         raise ConfigError(f"task must be one of {TASKS}, not {config.task!r}")
     task = tasks.get(config.task)
+    if config.model.state_frame not in models.STATE_FRAMES:
+        raise ConfigError(f"model.state_frame must be one of {models.STATE_FRAMES}, not "
+                          f"{config.model.state_frame!r}")
     shape = config.model.image_shape
     if (not isinstance(shape, tuple | list) or len(shape) != 3 or shape[-1] != 3
             or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in shape)):

@@ -471,6 +471,11 @@ def test_init_from_a_world_frame_model_starts_a_kart_frame_one_with_fresh_state_
     _, same, _, kept = _started_from_a_saved_model(store, tmp_path / "same", 9)
     for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(same), strict=True):
         np.testing.assert_array_equal(a, b)
+    # An unknown frame is one clear error before anything runs.
+    bad = tiny_config(store)
+    bad.model.state_frame = "camera"
+    with pytest.raises(training.ConfigError, match="model.state_frame must be one of"):
+        training.validate_config(bad)
 
 
 def test_only_outputs_trains_the_acceleration_column_alone_on_a_loaded_driftmodel(store,
