@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxkart import episode_store
-from jaxkart.return_sensitivity import lap_target
+from jaxkart.return_sensitivity import lap_target, replay_policy
 
 
 def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -129,17 +129,11 @@ def main(argv=None) -> int:
         return 2
     from tqdm import tqdm
 
-    from jaxkart import checkpoints, policy
-
-    try:
-        config, variables = checkpoints.load_for_inference(args.workdir, args.which)
-    except checkpoints.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
+    episodes = [s / n for s in stores for n in episode_store.finished_episode_names(s)[:args.laps]]
+    pol = replay_policy(args.workdir, args.which, episodes)
+    if pol is None:
         return 2
-    steps = [json.loads((s / n / "meta.json").read_text())["steps"] for s in stores
-             for n in episode_store.finished_episode_names(s)[:args.laps]]
-    pol = policy.make_policy_fn(config, variables, target_return=0.0, max_steps=max(steps))
-    with tqdm(total=len(steps), desc="laps", file=sys.stderr) as bar:
+    with tqdm(total=len(episodes), desc="laps", file=sys.stderr) as bar:
         rows = store_rows(pol, stores, angles, args.laps, bar)
     print(markdown(rows, angles))
     return 0

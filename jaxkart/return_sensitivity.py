@@ -132,6 +132,20 @@ def _parse(argv):
     return args
 
 
+def replay_policy(workdir, which: str, episodes: list[Path]):
+    """The DT of `workdir` (its `which` checkpoint) as a Policy long enough for the longest of
+    the stored `episodes`; None, with the error printed in one line, where it cannot load."""
+    from jaxkart import checkpoints, policy
+
+    try:
+        config, variables = checkpoints.load_for_inference(workdir, which)
+    except checkpoints.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
+    steps = max(json.loads((e / "meta.json").read_text())["steps"] for e in episodes)
+    return policy.make_policy_fn(config, variables, target_return=0.0, max_steps=steps)
+
+
 def main(argv=None) -> int:
     args = _parse(argv if argv is not None else sys.argv[1:])
     store = Path(args.store)
@@ -141,17 +155,11 @@ def main(argv=None) -> int:
         return 2
     from tqdm import tqdm
 
-    from jaxkart import checkpoints, policy
-
-    try:
-        config, variables = checkpoints.load_for_inference(args.workdir, args.which)
-    except checkpoints.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
+    episodes = [store / n for n in episode_store.finished_episode_names(store)]
+    pol = replay_policy(args.workdir, args.which, episodes)
+    if pol is None:
         return 2
-    steps = [json.loads((store / n / "meta.json").read_text())["steps"]
-             for n in episode_store.finished_episode_names(store)]
-    pol = policy.make_policy_fn(config, variables, target_return=0.0, max_steps=max(steps))
-    with tqdm(total=len(steps), desc="laps", file=sys.stderr) as bar:
+    with tqdm(total=len(episodes), desc="laps", file=sys.stderr) as bar:
         rows = lap_rows(store, pol, args.offsets, args.stretch, bar)
     print(markdown(rows, args.offsets, args.stretch))
     return 0
